@@ -1,0 +1,1 @@
+"""Reference cart plugins: they compose drivers and Ladder loops."""

@@ -1,0 +1,169 @@
+"""The small interface every drive and battery driver implements.
+
+A driver is driven by its host, as in ros2_control: once per control tick the loop calls
+``read()`` (take in the latest feedback), decides, sets commands, then calls ``write()`` (send
+this tick's commands and move the drive's state machine one step). Neither call sleeps, spins or
+waits on the bus for more than a small fraction of a tick; work that must wait (reconnecting,
+booting a node) happens in the background or in ``open()``.
+
+Velocities are in revolutions per minute of the motor shaft; each driver's configuration converts
+its native units. Carts convert to wheel speed.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class DriverError(Exception):
+    """Base of every error a driver raises on purpose."""
+
+
+class DriveNotFoundError(DriverError):
+    """A drive did not answer when it was opened (never booted, wrong address, no link)."""
+
+
+class DriveState(enum.Enum):
+    """Where a drive is, reduced from its protocol's own state machine."""
+
+    OFFLINE = "offline"  # not reachable: not booted, link down, heartbeat lost
+    DISABLED = "disabled"  # reachable, power stage off
+    ENABLING = "enabling"  # on the way to ENABLED
+    ENABLED = "enabled"  # power stage on, following the velocity command
+    QUICK_STOP = "quick_stop"  # braking to zero on its own ramp
+    FAULT = "fault"  # stopped on a fault; needs reset_fault()
+
+
+class WantedState(enum.Enum):
+    """What the host asked the drive to be."""
+
+    DISABLED = "disabled"
+    ENABLED = "enabled"
+    QUICK_STOP = "quick_stop"
+
+
+@dataclass(frozen=True)
+class DriveFault:
+    """A fault reported by a drive: its protocol code and a text a person can read."""
+
+    code: int
+    text: str
+    time: float  # time.monotonic() when it was received
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+class Drive(ABC):
+    """A velocity-controlled motor drive."""
+
+    name: str
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect and configure the drive; may block (called from ``init()``).
+
+        Raises :class:`DriverError` (or a subclass) naming the drive when it cannot.
+        """
+
+    @abstractmethod
+    def read(self) -> None:
+        """Take in the latest feedback (state, actual velocity, faults). Never blocks for long."""
+
+    @abstractmethod
+    def write(self) -> None:
+        """Send this tick's commands and step the state machine toward the wanted state."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Leave the drive safe (velocity zero, power stage disabled) and release the link.
+
+        Bounded in time, idempotent, and safe on a drive that was only half opened.
+        """
+
+    @abstractmethod
+    def set_velocity(self, rpm: float) -> None:
+        """Set the velocity command, sent by the next ``write()``."""
+
+    @abstractmethod
+    def enable(self) -> None:
+        """Ask for the power stage on; reached over the next ticks."""
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Ask for the power stage off."""
+
+    @abstractmethod
+    def quick_stop(self) -> None:
+        """Ask the drive to brake to zero on its own ramp."""
+
+    @abstractmethod
+    def reset_fault(self) -> None:
+        """Ask for a fault reset (sent as the protocol's reset edge by the next ``write()``)."""
+
+    @property
+    @abstractmethod
+    def state(self) -> DriveState:
+        """The drive's state as of the last ``read()``."""
+
+    @property
+    @abstractmethod
+    def actual_velocity(self) -> float:
+        """The measured motor velocity in rpm as of the last ``read()``."""
+
+    @property
+    @abstractmethod
+    def fault(self) -> DriveFault | None:
+        """The fault the drive is in, or None."""
+
+    @abstractmethod
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters and health for dashboards: errors, reconnects, link state."""
+
+
+class Battery(ABC):
+    """A battery pack or BMS read by a slow loop."""
+
+    name: str
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect; may block (called from ``init()``)."""
+
+    @abstractmethod
+    def read(self) -> None:
+        """Take in the latest measurements. Never blocks for long."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the link; idempotent."""
+
+    @property
+    @abstractmethod
+    def online(self) -> bool:
+        """True while measurements are fresh."""
+
+    @property
+    @abstractmethod
+    def state_of_charge(self) -> float:
+        """Percent, 0 to 100."""
+
+    @property
+    @abstractmethod
+    def voltage(self) -> float:
+        """Pack voltage in volts."""
+
+    @property
+    @abstractmethod
+    def current(self) -> float:
+        """Pack current in amperes, positive when discharging."""
+
+    @property
+    @abstractmethod
+    def temperature(self) -> float:
+        """Pack temperature in degrees Celsius."""
+
+    @abstractmethod
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters and health for dashboards."""
