@@ -1,0 +1,232 @@
+"""Opening a python-can bus from settings: the one place every CAN driver gets its bus from.
+
+The setting names are python-can's own (the keyword arguments of ``can.Bus`` and the keys of its
+``~/.canrc`` sections): ``interface``, ``channel``, ``bitrate``, ``receive_own_messages``, ``fd``,
+``data_bitrate``; any further interface-specific keyword argument goes in ``options``. python-can's
+config files and ``CAN_*`` environment variables are deliberately not consulted: the settings
+are the whole truth, so a bench and a cart open the same bus from the same file.
+
+A bus that cannot be opened raises :class:`CanBusError` saying what is missing (SocketCAN in the
+kernel, the channel, the link being up, the interface's driver) and how to fix it.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import socket
+import struct
+import types
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from drivers.base import DriverError
+from drivers.config import settings_from_mapping
+
+logger = logging.getLogger("ladder.drivers.canbus")
+
+#: How to get a SocketCAN channel or a bus without one, quoted in error messages.
+FIX_VCAN = "create it with `sudo ./vcan_setup.sh {channel}`"
+FIX_NO_KERNEL_CAN = (
+    "use a kernel with CAN support and run `sudo ./vcan_setup.sh {channel}`, "
+    'or set interface = "virtual" for a bench in one process, '
+    "or run the SocketCAN tests in a VM with `tools/vcan-vm`"
+)
+
+_IFF_UP = 0x1
+_SIOCGIFFLAGS = 0x8913
+_SETTING_NAMES = ("interface", "channel", "bitrate", "receive_own_messages", "fd", "data_bitrate")
+
+
+class CanBusError(DriverError):
+    """A CAN bus could not be opened; the message names the channel and the fix."""
+
+    def __init__(self, settings: CanBusSettings, message: str) -> None:
+        self.settings = settings
+        super().__init__(f"CAN bus {settings.interface} channel {settings.channel!r}: {message}")
+
+
+@dataclass(frozen=True)
+class CanBusSettings:
+    """Which CAN bus to open, in python-can's terms.
+
+    ``bitrate`` and ``fd`` left as None keep the interface's own default (SocketCAN takes its
+    bitrate from the kernel link, set with ``ip link``). ``options`` holds further keyword
+    arguments for the interface, e.g. ``{"port": 43113}`` for ``udp_multicast``.
+    """
+
+    interface: str = "socketcan"
+    channel: str = "vcan0"
+    bitrate: int | None = None
+    receive_own_messages: bool = False
+    fd: bool | None = None
+    data_bitrate: int | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # A read-only view keeps the frozen settings truly unchangeable.
+        object.__setattr__(self, "options", types.MappingProxyType(dict(self.options)))
+
+    def validate(self) -> None:
+        """Raise ValueError (with ``key`` set) for a value python-can would refuse or misread."""
+        if self.interface not in can.interfaces.VALID_INTERFACES:
+            raise _setting_error(
+                "interface",
+                f"unknown CAN interface {self.interface!r} "
+                f"(python-can knows: {', '.join(sorted(can.interfaces.VALID_INTERFACES))})",
+            )
+        if not self.channel:
+            raise _setting_error("channel", "must not be empty")
+        for name in ("bitrate", "data_bitrate"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise _setting_error(name, f"must be a positive number of bit/s, got {value!r}")
+        clashing = sorted(set(self.options) & set(_SETTING_NAMES))
+        if clashing:
+            raise _setting_error(
+                "options", f"{clashing[0]!r} is a setting of its own; set it outside options"
+            )
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any] | None, where: str) -> CanBusSettings:
+        """Read settings from a mapping (a TOML table); ``where`` names it in errors."""
+        return settings_from_mapping(cls, mapping, where)
+
+    def bus_arguments(self) -> dict[str, Any]:
+        """The keyword arguments for ``can.Bus`` these settings stand for."""
+        arguments: dict[str, Any] = {
+            "interface": self.interface,
+            "channel": self.channel,
+            "receive_own_messages": self.receive_own_messages,
+        }
+        for name in ("bitrate", "fd", "data_bitrate"):
+            value = getattr(self, name)
+            if value is not None:
+                arguments[name] = value
+        arguments.update(self.options)
+        return arguments
+
+
+def _setting_error(key: str, message: str) -> ValueError:
+    error = ValueError(message)
+    error.key = key  # type: ignore[attr-defined]  # read by settings_from_mapping
+    return error
+
+
+def kernel_has_socketcan() -> bool:
+    """True when this kernel can create CAN sockets (False where CAN is not built in)."""
+    family = getattr(socket, "AF_CAN", None)
+    if family is None:
+        return False
+    try:
+        probe = socket.socket(family, socket.SOCK_RAW, getattr(socket, "CAN_RAW", 1))
+    except OSError as error:
+        if error.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return False
+        raise
+    probe.close()
+    return True
+
+
+def network_interface_is_up(name: str) -> bool | None:
+    """Whether network interface ``name`` is administratively up; None if it does not exist.
+
+    Asks the kernel in the caller's network namespace (``/sys/class/net`` may show another).
+    """
+    try:
+        socket.if_nametoindex(name)
+    except OSError:
+        return None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        request = struct.pack("16sH14x", name.encode()[:15], 0)
+        try:
+            reply = fcntl.ioctl(probe.fileno(), _SIOCGIFFLAGS, request)
+        except OSError as error:
+            if error.errno in (errno.ENODEV, errno.ENXIO):
+                return None
+            raise
+    (flags,) = struct.unpack_from("H", reply, 16)
+    return bool(flags & _IFF_UP)
+
+
+def _check_socketcan_channel(settings: CanBusSettings) -> None:
+    channel = settings.channel
+    if not kernel_has_socketcan():
+        raise CanBusError(
+            settings,
+            "this kernel has no SocketCAN support (creating a CAN socket fails with errno 97, "
+            f"EAFNOSUPPORT); {FIX_NO_KERNEL_CAN.format(channel=channel)}",
+        )
+    up = network_interface_is_up(channel)
+    if up is None:
+        fix = (
+            FIX_VCAN.format(channel=channel)
+            if channel.startswith("vcan")
+            else "check that the CAN adapter is connected (`ip link` lists it)"
+        )
+        raise CanBusError(settings, f"no such network interface {channel!r}; {fix}")
+    if not up:
+        fix = (
+            f"bring it up with `sudo ./vcan_setup.sh {channel}`"
+            if channel.startswith("vcan")
+            else f"bring it up with `sudo ip link set {channel} up type can bitrate BITRATE`"
+        )
+        raise CanBusError(settings, f"network interface {channel!r} is down; {fix}")
+
+
+def _explain_os_error(settings: CanBusSettings, error: OSError) -> CanBusError:
+    channel = settings.channel
+    if error.errno == errno.EAFNOSUPPORT:
+        text = f"this kernel has no SocketCAN support (errno 97); {FIX_NO_KERNEL_CAN}"
+    elif error.errno in (errno.ENODEV, errno.ENXIO):
+        text = f"no such network interface {channel!r}; {FIX_VCAN}"
+    elif error.errno == errno.ENETDOWN:
+        text = f"network interface {channel!r} is down; {FIX_VCAN}"
+    else:
+        text = f"could not open the bus: {error}"
+    return CanBusError(settings, text.format(channel=channel))
+
+
+def open_can_bus(settings: CanBusSettings) -> can.BusABC:
+    """Open the bus ``settings`` describe; raises :class:`CanBusError` saying why it cannot.
+
+    For ``socketcan`` the kernel support, the channel's existence and its link being up are
+    checked first, so a missing ``vcan0`` is an error here and not on the first send.
+    """
+    try:
+        settings.validate()
+    except ValueError as error:
+        raise CanBusError(settings, f"{getattr(error, 'key', 'settings')}: {error}") from None
+    if settings.interface == "socketcan":
+        _check_socketcan_channel(settings)
+    if settings.interface == "udp_multicast" and settings.receive_own_messages:
+        raise CanBusError(
+            settings,
+            "udp_multicast cannot set receive_own_messages (a sending bus always gets its own "
+            "frames back); leave it false",
+        )
+    try:
+        bus = can.Bus(ignore_config=True, **settings.bus_arguments())
+    except can.CanInterfaceNotImplementedError as error:
+        raise CanBusError(
+            settings, f"interface {settings.interface!r} cannot be loaded here: {error}"
+        ) from error
+    except OSError as error:
+        raise _explain_os_error(settings, error) from error
+    except can.CanError as error:
+        raise CanBusError(settings, f"could not open the bus: {error}") from error
+    logger.info("opened CAN bus %s channel %r", settings.interface, settings.channel)
+    return bus
+
+
+__all__ = [
+    "CanBusError",
+    "CanBusSettings",
+    "kernel_has_socketcan",
+    "network_interface_is_up",
+    "open_can_bus",
+]
