@@ -1,0 +1,24 @@
+"""Modbus TCP/RTU drives and batteries described by register maps, and their simulated peers."""
+
+from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
+from drivers.modbus.link import ModbusLinkSettings
+from drivers.modbus.registers import (
+    BatteryRegisterMap,
+    DriveRegisterMap,
+    ModbusError,
+    ModbusExceptionError,
+    ModbusLinkError,
+    RegisterSpec,
+)
+
+__all__ = [
+    "BatteryRegisterMap",
+    "DriveRegisterMap",
+    "ModbusDrive",
+    "ModbusDriveSettings",
+    "ModbusError",
+    "ModbusExceptionError",
+    "ModbusLinkError",
+    "ModbusLinkSettings",
+    "RegisterSpec",
+]

@@ -1,0 +1,294 @@
+"""A velocity drive (VFD, BLDC controller) over Modbus TCP or RTU, described by a register map.
+
+Each ``write()`` hands this tick's control word and setpoint to a background exchange (see
+:mod:`drivers.modbus.link` for why) and each ``read()`` takes the latest feedback it published;
+neither waits on the bus. When feedback is older than ``stale_after_s`` the drive reads as
+OFFLINE. Exception responses to the cyclic exchange are counted and kept in
+``last_error`` (a :class:`ModbusExceptionError` naming register and reason); the blocking
+``read_register`` / ``write_register`` calls (for ``init()`` and tools) raise them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.base import Drive, DriveFault, DriveNotFoundError, DriveState, WantedState
+from drivers.config import settings_from_mapping
+from drivers.modbus.link import ExchangeWorker, ModbusLink, ModbusLinkSettings
+from drivers.modbus.registers import (
+    DriveRegisterMap,
+    ModbusError,
+    ModbusExceptionError,
+    ModbusLinkError,
+    plan_reads,
+)
+
+logger = logging.getLogger("ladder.drivers.modbus")
+
+
+@dataclass(frozen=True)
+class ModbusDriveSettings:
+    """A Modbus drive: its name, link and register map."""
+
+    name: str = "modbus-drive"
+    link: ModbusLinkSettings = field(default_factory=ModbusLinkSettings)
+    registers: DriveRegisterMap = field(default_factory=DriveRegisterMap)
+    stale_after_s: float = 0.25
+    close_timeout_s: float = 0.5
+
+    def validate(self) -> None:
+        if self.stale_after_s <= 0:
+            raise ValueError(f"stale_after_s: must be positive, got {self.stale_after_s}")
+
+    @classmethod
+    def from_mapping(cls, mapping: Any, where: str = "modbus drive") -> ModbusDriveSettings:
+        """Settings from a TOML table or dict; a clear :class:`ConfigError` on bad input."""
+        return settings_from_mapping(cls, mapping, where)
+
+
+@dataclass
+class _Feedback:
+    time: float = 0.0
+    actual_rpm: float = 0.0
+    status: int = 0
+    fault_code: int = 0
+
+
+class ModbusDrive(Drive):
+    """A drive whose control word, setpoint, actual speed and status live in Modbus registers."""
+
+    def __init__(self, settings: ModbusDriveSettings) -> None:
+        self.settings = settings
+        self.name = settings.name
+        self.registers = settings.registers
+        self._named = self.registers.named_registers()
+        self._read_plan = plan_reads(self._named, ("actual", "status", "fault_code"))
+        self._link = ModbusLink(self.name, settings.link)
+        self._worker = ExchangeWorker(self._link, self._exchange, self._link_down)
+        self._lock = threading.Lock()
+        self._wanted = WantedState.DISABLED
+        self._velocity_rpm = 0.0
+        self._reset_requested = False
+        self._pending_control = 0
+        self._pending_setpoint = 0.0
+        self._published = _Feedback()
+        self._feedback = _Feedback()
+        self._state = DriveState.OFFLINE
+        self._fault: DriveFault | None = None
+        self._opened = False
+
+    # --- lifecycle -----------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Connect, check every mapped register answers, and start the background exchange.
+
+        Raises :class:`DriveNotFoundError` when the device cannot be reached and
+        :class:`ModbusExceptionError` when a mapped register is refused.
+        """
+        try:
+            self._link.connect()
+        except ModbusLinkError as error:
+            raise DriveNotFoundError(str(error)) from error
+        try:
+            for span in plan_reads(self._named, self._named):
+                self._link.read_span(span)
+            self._exchange_once(control=0, setpoint=0.0)
+        except ModbusLinkError as error:
+            self._link.close()
+            raise DriveNotFoundError(str(error)) from error
+        except ModbusError:
+            self._link.close()
+            raise
+        self._opened = True
+        self._worker.start()
+        self._feedback = self._take_published()
+        self._update_state()
+
+    def close(self) -> None:
+        """Command zero speed and power off (bounded by ``close_timeout_s``), then disconnect."""
+        self._wanted = WantedState.DISABLED
+        self._velocity_rpm = 0.0
+        stopped = self._worker.stop(self.settings.close_timeout_s)
+        if not stopped:
+            logger.warning("%s: exchange thread still busy at close", self.name)
+        if self._link.connected:
+            try:
+                self._exchange_once(control=0, setpoint=0.0, feedback=False)
+            except ModbusError as error:
+                logger.warning("%s: could not leave the drive disabled: %s", self.name, error)
+        self._link.close()
+        self._opened = False
+        self._state = DriveState.OFFLINE
+
+    # --- the tick ------------------------------------------------------------------------
+
+    def read(self) -> None:
+        self._feedback = self._take_published()
+        self._update_state()
+
+    def write(self) -> None:
+        control = self._control_word()
+        with self._lock:
+            self._pending_control = control
+            self._pending_setpoint = (
+                self._velocity_rpm if self._wanted is WantedState.ENABLED else 0.0
+            )
+        if self._reset_requested and control & (1 << self.registers.control_fault_reset_bit):
+            # The reset bit goes out on this exchange only; the next one clears it (an edge).
+            self._reset_requested = False
+        self._worker.wake()
+
+    def _control_word(self) -> int:
+        registers = self.registers
+        word = 0
+        if self._wanted is WantedState.ENABLED:
+            word |= 1 << registers.control_enable_bit
+        elif self._wanted is WantedState.QUICK_STOP:
+            word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
+        if self._reset_requested:
+            word = 1 << registers.control_fault_reset_bit
+        return word
+
+    def _take_published(self) -> _Feedback:
+        with self._lock:
+            return _Feedback(**vars(self._published))
+
+    def _update_state(self) -> None:
+        feedback = self._feedback
+        registers = self.registers
+        if not self._opened or time.monotonic() - feedback.time > self.settings.stale_after_s:
+            self._state = DriveState.OFFLINE
+            return
+        status = feedback.status
+        if status & (1 << registers.status_fault_bit):
+            self._state = DriveState.FAULT
+            if self._fault is None or self._fault.code != feedback.fault_code:
+                text = registers.fault_texts.get(
+                    str(feedback.fault_code), f"drive fault code {feedback.fault_code}"
+                )
+                self._fault = DriveFault(feedback.fault_code, text, time.monotonic())
+                logger.warning("%s: fault %s: %s", self.name, feedback.fault_code, text)
+            return
+        self._fault = None
+        if status & (1 << registers.status_quick_stop_bit):
+            self._state = DriveState.QUICK_STOP
+        elif status & (1 << registers.status_enabled_bit):
+            self._state = DriveState.ENABLED
+        elif self._wanted is WantedState.ENABLED:
+            self._state = DriveState.ENABLING
+        else:
+            self._state = DriveState.DISABLED
+
+    # --- background exchange -------------------------------------------------------------
+
+    def _exchange(self) -> None:
+        with self._lock:
+            control, setpoint = self._pending_control, self._pending_setpoint
+        self._exchange_once(control, setpoint)
+
+    def _exchange_once(self, control: int, setpoint: float, feedback: bool = True) -> None:
+        registers = self.registers
+        control_words = registers.control.encode_raw(control)
+        setpoint_words = registers.setpoint.encode(setpoint)
+        if registers.setpoint.address == registers.control.address + registers.control.count:
+            self._link.write_words(
+                "control+setpoint", registers.control.address, control_words + setpoint_words
+            )
+        else:
+            self._link.write_words("setpoint", registers.setpoint.address, setpoint_words)
+            self._link.write_words("control", registers.control.address, control_words)
+        if not feedback:
+            return
+        values: dict[str, float] = {}
+        for span in self._read_plan:
+            words = self._link.read_span(span)
+            for name in span.names:
+                spec = self._named[name]
+                start = spec.address - span.address
+                values[name] = spec.decode(words[start : start + spec.count])
+        published = _Feedback(
+            time=time.monotonic(),
+            actual_rpm=values["actual"],
+            status=int(values["status"]),
+            fault_code=int(values["fault_code"]),
+        )
+        with self._lock:
+            self._published = published
+
+    def _link_down(self) -> None:
+        logger.debug("%s: link down, feedback goes stale", self.name)
+
+    # --- commands ------------------------------------------------------------------------
+
+    def set_velocity(self, rpm: float) -> None:
+        self._velocity_rpm = float(rpm)
+
+    def enable(self) -> None:
+        self._wanted = WantedState.ENABLED
+
+    def disable(self) -> None:
+        self._wanted = WantedState.DISABLED
+
+    def quick_stop(self) -> None:
+        self._wanted = WantedState.QUICK_STOP
+
+    def reset_fault(self) -> None:
+        self._reset_requested = True
+
+    # --- blocking parameter access (init(), tools; not for the tick) ---------------------
+
+    def read_register(self, name: str) -> float:
+        """Read a mapped register by name now; raises the typed errors."""
+        spec = self._named.get(name)
+        if spec is None:
+            raise KeyError(f"{self.name}: no register {name!r} (known: {', '.join(self._named)})")
+        return self._link.read(name, spec)
+
+    def write_register(self, name: str, value: float) -> None:
+        """Write a mapped register by name now; raises the typed errors."""
+        spec = self._named.get(name)
+        if spec is None:
+            raise KeyError(f"{self.name}: no register {name!r} (known: {', '.join(self._named)})")
+        self._link.write_words(name, spec.address, spec.encode(value))
+
+    # --- state ---------------------------------------------------------------------------
+
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    @property
+    def actual_velocity(self) -> float:
+        return self._feedback.actual_rpm if self._state is not DriveState.OFFLINE else 0.0
+
+    @property
+    def fault(self) -> DriveFault | None:
+        return self._fault
+
+    @property
+    def wanted(self) -> WantedState:
+        """What the host last asked for."""
+        return self._wanted
+
+    @property
+    def last_error(self) -> Exception | None:
+        """The last error of the background exchange (typed), or None."""
+        return self._worker.last_error
+
+    def diagnostics(self) -> dict[str, Any]:
+        age = time.monotonic() - self._feedback.time if self._feedback.time else None
+        return {
+            "name": self.name,
+            "link": self.settings.link.describe(),
+            "online": self._state is not DriveState.OFFLINE,
+            "state": self._state.value,
+            "feedback_age_ms": None if age is None else round(age * 1000, 1),
+            **self._worker.snapshot(),
+        }
+
+
+__all__ = ["ModbusDrive", "ModbusDriveSettings", "ModbusExceptionError"]

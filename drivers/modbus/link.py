@@ -1,0 +1,329 @@
+"""The link to one Modbus device (TCP or RTU) and the background thread that talks over it.
+
+Why a background thread: one exchange with a drive is several Modbus transactions (write the
+commands, read the feedback). Over TCP on loopback that is ~0.2 ms each, but over RTU at 115200
+baud it is ~2.7 ms each, and a silent device costs a whole timeout. Done inside ``read()`` /
+``write()`` that would eat most of a 20 ms tick, and a dead server would stall the loop for
+the timeout on every tick. So each ``write()`` only hands the latest commands over and wakes
+the worker, which runs one exchange and publishes the results; ``read()`` picks up the latest
+published results. The tick never waits on the bus; the worker is paced by the host's ticks
+(one exchange per wake, none while nobody ticks) and reconnects with backoff on its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+from pymodbus.exceptions import ModbusException
+from pymodbus.framer import FramerType
+
+from drivers.modbus.registers import (
+    ModbusExceptionError,
+    ModbusLinkError,
+    ReadSpan,
+    RegisterSpec,
+)
+
+logger = logging.getLogger("ladder.drivers.modbus")
+
+
+@dataclass(frozen=True)
+class ModbusLinkSettings:
+    """How to reach a Modbus device.
+
+    ``transport`` "tcp" uses ``host``/``port``; "rtu" uses ``serial_port``/``baudrate``.
+    ``timeout_s`` bounds each transaction (no retries: the next exchange is the retry).
+    """
+
+    transport: Literal["tcp", "rtu"] = "tcp"
+    host: str = "127.0.0.1"
+    port: int = 502
+    serial_port: str = ""
+    baudrate: int = 115200
+    device_id: int = 1
+    timeout_s: float = 0.1
+    reconnect_min_s: float = 0.05
+    reconnect_max_s: float = 2.0
+
+    def validate(self) -> None:
+        if self.transport == "rtu" and not self.serial_port:
+            raise ValueError("serial_port: required when transport is 'rtu'")
+        if not 0 < self.port <= 0xFFFF:
+            raise ValueError(f"port: {self.port} outside 1..65535")
+        if not 0 <= self.device_id <= 247:
+            raise ValueError(f"device_id: {self.device_id} outside 0..247")
+        if self.timeout_s <= 0:
+            raise ValueError(f"timeout_s: must be positive, got {self.timeout_s}")
+        if not 0 < self.reconnect_min_s <= self.reconnect_max_s:
+            raise ValueError("reconnect_min_s must be positive and <= reconnect_max_s")
+
+    def describe(self) -> str:
+        """Where the device is, for messages."""
+        if self.transport == "tcp":
+            return f"tcp://{self.host}:{self.port}/{self.device_id}"
+        return f"rtu:{self.serial_port}@{self.baudrate}/{self.device_id}"
+
+
+class ModbusLink:
+    """A Modbus client for one device whose calls raise this driver's typed errors.
+
+    Thread safe: one transaction at a time.
+    """
+
+    def __init__(self, device: str, settings: ModbusLinkSettings) -> None:
+        self.device = device
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._client: ModbusTcpClient | ModbusSerialClient | None = None
+
+    def _make_client(self) -> ModbusTcpClient | ModbusSerialClient:
+        settings = self.settings
+        if settings.transport == "tcp":
+            return ModbusTcpClient(
+                settings.host, port=settings.port, timeout=settings.timeout_s, retries=0
+            )
+        return ModbusSerialClient(
+            settings.serial_port,
+            framer=FramerType.RTU,
+            baudrate=settings.baudrate,
+            timeout=settings.timeout_s,
+            retries=0,
+        )
+
+    @property
+    def connected(self) -> bool:
+        """True while a client is open (it may still fail on the next request)."""
+        return self._client is not None
+
+    def connect(self) -> None:
+        """Open the connection; raises :class:`ModbusLinkError` when it cannot."""
+        with self._lock:
+            self._close_locked()
+            client = self._make_client()
+            try:
+                ok = client.connect()
+            except (ModbusException, OSError) as error:
+                client.close()
+                raise ModbusLinkError(
+                    f"{self.device}: cannot connect to {self.settings.describe()}: {error}"
+                ) from error
+            if not ok:
+                client.close()
+                raise ModbusLinkError(
+                    f"{self.device}: cannot connect to {self.settings.describe()}"
+                )
+            self._client = client
+
+    def close(self) -> None:
+        """Close the connection; idempotent."""
+        with self._lock:
+            self._close_locked()
+
+    def _close_locked(self) -> None:
+        if self._client is not None:
+            try:
+                self._client.close()
+            except Exception:  # closing a broken client must not raise
+                logger.debug("%s: error closing client", self.device, exc_info=True)
+            self._client = None
+
+    def _call(self, what: str, register: str, address: int, function: Callable[..., Any]) -> Any:
+        with self._lock:
+            if self._client is None:
+                raise ModbusLinkError(f"{self.device}: not connected")
+            try:
+                response = function(self._client)
+            except (ModbusException, OSError, ValueError) as error:
+                self._close_locked()
+                raise ModbusLinkError(
+                    f"{self.device}: {what} of {register!r} at {address} failed: {error}"
+                ) from error
+        if response.isError():
+            code = getattr(response, "exception_code", None)
+            if code is None:
+                raise ModbusLinkError(f"{self.device}: {what} of {register!r}: {response}")
+            raise ModbusExceptionError(self.device, register, address, code, what)
+        return response
+
+    def read_span(self, span: ReadSpan) -> list[int]:
+        """Read the registers of ``span``; names its members in errors."""
+        register = "+".join(span.names)
+        device_id = self.settings.device_id
+        if span.table == "holding":
+            response = self._call(
+                "read", register, span.address,
+                lambda client: client.read_holding_registers(
+                    span.address, count=span.count, device_id=device_id
+                ),
+            )
+        else:
+            response = self._call(
+                "read", register, span.address,
+                lambda client: client.read_input_registers(
+                    span.address, count=span.count, device_id=device_id
+                ),
+            )
+        words = list(response.registers)
+        if len(words) != span.count:
+            raise ModbusLinkError(
+                f"{self.device}: read of {register!r} returned {len(words)} words, "
+                f"expected {span.count}"
+            )
+        return words
+
+    def read(self, name: str, spec: RegisterSpec) -> float:
+        """Read one register and return its engineering value."""
+        span = ReadSpan(spec.table, spec.address, spec.count, (name,))
+        return spec.decode(self.read_span(span))
+
+    def write_words(self, name: str, address: int, words: list[int]) -> None:
+        """Write holding registers starting at ``address`` (FC 6 for one word, FC 16 otherwise)."""
+        device_id = self.settings.device_id
+        if len(words) == 1:
+            self._call(
+                "write", name, address,
+                lambda client: client.write_register(address, words[0], device_id=device_id),
+            )
+        else:
+            self._call(
+                "write", name, address,
+                lambda client: client.write_registers(address, words, device_id=device_id),
+            )
+
+
+class ExchangeWorker:
+    """Runs ``exchange()`` on a background thread each time it is woken, reconnecting with backoff.
+
+    ``exchange`` raises :class:`ModbusLinkError` when the link failed (the worker reconnects)
+    and :class:`ModbusExceptionError` when the device refused a request (the link stays up).
+    Every failure is counted and kept as ``last_error``; none ends the thread.
+    """
+
+    def __init__(
+        self, link: ModbusLink, exchange: Callable[[], None], on_link_down: Callable[[], None]
+    ) -> None:
+        self.link = link
+        self._exchange = exchange
+        self._on_link_down = on_link_down
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.exchanges = 0
+        self.errors = 0
+        self.link_errors = 0
+        self.device_errors = 0
+        self.reconnects = 0
+        self.last_error: Exception | None = None
+        self.last_exchange_s = 0.0
+        self.max_exchange_s = 0.0
+        self._backoff_s = link.settings.reconnect_min_s
+        self._busy = threading.Event()
+
+    def start(self) -> None:
+        """Start the thread (the link should already be connected, but need not be)."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(
+            target=self._run, name=f"modbus-{self.link.device}", daemon=True
+        )
+        self._thread.start()
+
+    def wake(self) -> None:
+        """Ask for one exchange (coalesced: waking a busy worker asks for one more)."""
+        self._wake.set()
+
+    @property
+    def busy(self) -> bool:
+        """True while an exchange or reconnect attempt is running."""
+        return self._busy.is_set()
+
+    def stop(self, timeout_s: float = 1.0) -> bool:
+        """Stop the thread; True when it ended within ``timeout_s``."""
+        self._stop.set()
+        self._wake.set()
+        thread, self._thread = self._thread, None
+        if thread is None:
+            return True
+        thread.join(timeout_s)
+        return not thread.is_alive()
+
+    def _record(self, error: Exception, link: bool) -> None:
+        with self._lock:
+            self.errors += 1
+            if link:
+                self.link_errors += 1
+            else:
+                self.device_errors += 1
+            self.last_error = error
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            self._busy.set()
+            try:
+                if not self.link.connected:
+                    if not self._reconnect():
+                        continue
+                started = time.monotonic()
+                try:
+                    self._exchange()
+                except ModbusLinkError as error:
+                    self._record(error, link=True)
+                    logger.warning("%s: link lost: %s", self.link.device, error)
+                    self.link.close()
+                    self._on_link_down()
+                    continue
+                except ModbusExceptionError as error:
+                    self._record(error, link=False)
+                    logger.warning("%s", error)
+                except Exception as error:  # a bug in decoding must not end the thread
+                    self._record(error, link=False)
+                    logger.exception("%s: exchange failed", self.link.device)
+                duration = time.monotonic() - started
+                with self._lock:
+                    self.exchanges += 1
+                    self.last_exchange_s = duration
+                    self.max_exchange_s = max(self.max_exchange_s, duration)
+            finally:
+                self._busy.clear()
+
+    def _reconnect(self) -> bool:
+        try:
+            self.link.connect()
+        except ModbusLinkError as error:
+            self._record(error, link=True)
+            logger.debug("%s: reconnect failed: %s", self.link.device, error)
+            # Back off on the stop event so stop() is never delayed by the backoff.
+            self._stop.wait(self._backoff_s)
+            self._backoff_s = min(self._backoff_s * 2, self.link.settings.reconnect_max_s)
+            return False
+        self._backoff_s = self.link.settings.reconnect_min_s
+        with self._lock:
+            self.reconnects += 1
+        logger.info("%s: reconnected to %s", self.link.device, self.link.settings.describe())
+        return True
+
+    def snapshot(self) -> dict[str, Any]:
+        """Counters for diagnostics()."""
+        with self._lock:
+            return {
+                "exchanges": self.exchanges,
+                "errors": self.errors,
+                "link_errors": self.link_errors,
+                "device_errors": self.device_errors,
+                "reconnects": self.reconnects,
+                "last_error": None if self.last_error is None else str(self.last_error),
+                "last_exchange_ms": round(self.last_exchange_s * 1000, 3),
+                "max_exchange_ms": round(self.max_exchange_s * 1000, 3),
+            }

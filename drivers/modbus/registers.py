@@ -1,0 +1,264 @@
+"""Register maps: where a Modbus device keeps each value and how its raw words become units.
+
+A drive or BMS is described entirely by settings (a TOML table or a dict), so a new VFD is a
+config entry, not code. Each value is a :class:`RegisterSpec`: its address, register table,
+width, signedness, word order and scale (engineering unit per raw count).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+from drivers.base import DriverError
+
+
+class ExceptionCode(enum.IntEnum):
+    """Modbus exception codes (Modbus Application Protocol v1.1b3, section 7)."""
+
+    ILLEGAL_FUNCTION = 0x01
+    ILLEGAL_DATA_ADDRESS = 0x02
+    ILLEGAL_DATA_VALUE = 0x03
+    SERVER_DEVICE_FAILURE = 0x04
+    ACKNOWLEDGE = 0x05
+    SERVER_DEVICE_BUSY = 0x06
+    NEGATIVE_ACKNOWLEDGE = 0x07
+    MEMORY_PARITY_ERROR = 0x08
+    GATEWAY_PATH_UNAVAILABLE = 0x0A
+    GATEWAY_TARGET_FAILED_TO_RESPOND = 0x0B
+
+
+EXCEPTION_MEANINGS: dict[int, str] = {
+    0x01: "illegal function (the device does not support this request on this register)",
+    0x02: "illegal data address (no such register, or not writable)",
+    0x03: "illegal data value (value out of the range the device accepts)",
+    0x04: "server device failure",
+    0x05: "acknowledge (long operation in progress)",
+    0x06: "server device busy",
+    0x07: "negative acknowledge",
+    0x08: "memory parity error",
+    0x0A: "gateway path unavailable",
+    0x0B: "gateway target device failed to respond",
+}
+
+
+class ModbusError(DriverError):
+    """Base of the Modbus driver's errors."""
+
+
+class ModbusLinkError(ModbusError):
+    """The link to a Modbus device is down, timed out or answered garbage."""
+
+
+class ModbusExceptionError(ModbusError):
+    """A Modbus device answered a request with an exception response."""
+
+    def __init__(
+        self, device: str, register: str, address: int, code: int, request: str
+    ) -> None:
+        self.device = device
+        self.register = register
+        self.address = address
+        self.code = code
+        self.request = request
+        meaning = EXCEPTION_MEANINGS.get(code, "unknown exception code")
+        self.meaning = meaning
+        super().__init__(
+            f"{device}: {request} of register {register!r} at address {address} refused "
+            f"with Modbus exception {code:#04x}: {meaning}"
+        )
+
+
+Table = Literal["holding", "input"]
+
+
+@dataclass(frozen=True)
+class RegisterSpec:
+    """One value in a device's register space.
+
+    ``scale`` is the unit (rpm, V, A, ...) per raw count: ``value = raw * scale + offset``.
+    ``word_order`` says which 16-bit word of a 32-bit value comes first ("big": high word first).
+    """
+
+    address: int
+    table: Table = "holding"
+    width: Literal[16, 32] = 16
+    signed: bool = False
+    word_order: Literal["big", "little"] = "big"
+    scale: float = 1.0
+    offset: float = 0.0
+    writable: bool = False
+
+    def validate(self) -> None:
+        if not 0 <= self.address <= 0xFFFF - (self.width // 16 - 1):
+            raise ValueError(f"address {self.address} outside 0..65535")
+        if self.scale == 0:
+            raise ValueError("scale must not be 0")
+        if self.writable and self.table == "input":
+            raise ValueError("input registers cannot be writable")
+
+    @property
+    def count(self) -> int:
+        """How many 16-bit registers the value occupies."""
+        return self.width // 16
+
+    def raw_range(self) -> tuple[int, int]:
+        """The smallest and largest raw integer the register can hold."""
+        bits = self.width
+        if self.signed:
+            return -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+        return 0, (1 << bits) - 1
+
+    def decode_raw(self, words: Sequence[int]) -> int:
+        """Raw integer from this register's words (as read from the device)."""
+        if len(words) != self.count:
+            raise ModbusLinkError(f"expected {self.count} words, got {len(words)}")
+        ordered = list(words) if self.word_order == "big" else list(reversed(words))
+        raw = 0
+        for word in ordered:
+            raw = (raw << 16) | (word & 0xFFFF)
+        if self.signed and raw >= 1 << (self.width - 1):
+            raw -= 1 << self.width
+        return raw
+
+    def encode_raw(self, raw: int) -> list[int]:
+        """Words to write for a raw integer; saturates at the register's range."""
+        low, high = self.raw_range()
+        raw = min(max(int(raw), low), high) & ((1 << self.width) - 1)
+        words = [(raw >> (16 * index)) & 0xFFFF for index in reversed(range(self.count))]
+        return words if self.word_order == "big" else list(reversed(words))
+
+    def decode(self, words: Sequence[int]) -> float:
+        """Engineering value from this register's words."""
+        return self.decode_raw(words) * self.scale + self.offset
+
+    def encode(self, value: float) -> list[int]:
+        """Words for an engineering value (rounded to the nearest count, saturated)."""
+        return self.encode_raw(round((value - self.offset) / self.scale))
+
+
+@dataclass(frozen=True)
+class DriveRegisterMap:
+    """Where a velocity drive keeps its control word, setpoint, actual speed and status.
+
+    ``setpoint`` and ``actual`` scale to rpm. The control word's bits and the status word's bits
+    are given by number; ``fault_texts`` maps a fault code (as a decimal string, TOML keys being
+    strings) to a text a person can read.
+    """
+
+    control: RegisterSpec = RegisterSpec(address=0, writable=True)
+    setpoint: RegisterSpec = RegisterSpec(address=1, signed=True, writable=True)
+    actual: RegisterSpec = RegisterSpec(address=10, width=32, signed=True, scale=0.01)
+    status: RegisterSpec = RegisterSpec(address=12)
+    fault_code: RegisterSpec = RegisterSpec(address=13)
+    control_enable_bit: int = 0
+    control_quick_stop_bit: int = 2
+    control_fault_reset_bit: int = 7
+    status_enabled_bit: int = 0
+    status_quick_stop_bit: int = 2
+    status_fault_bit: int = 3
+    fault_texts: dict[str, str] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        for name in ("control", "setpoint"):
+            spec: RegisterSpec = getattr(self, name)
+            if spec.table != "holding" or not spec.writable:
+                raise ValueError(f"{name}: must be a writable holding register")
+        for name in (
+            "control_enable_bit",
+            "control_quick_stop_bit",
+            "control_fault_reset_bit",
+            "status_enabled_bit",
+            "status_quick_stop_bit",
+            "status_fault_bit",
+        ):
+            if not 0 <= getattr(self, name) <= 15:
+                raise ValueError(f"{name}: bit {getattr(self, name)} outside 0..15")
+        check_no_overlap(self.named_registers())
+
+    def named_registers(self) -> dict[str, RegisterSpec]:
+        """The map's registers by name."""
+        return {
+            "control": self.control,
+            "setpoint": self.setpoint,
+            "actual": self.actual,
+            "status": self.status,
+            "fault_code": self.fault_code,
+        }
+
+
+@dataclass(frozen=True)
+class BatteryRegisterMap:
+    """Where a BMS keeps state of charge (%), voltage (V), current (A, + = discharging), temperature (°C)."""
+
+    state_of_charge: RegisterSpec = RegisterSpec(address=0, table="input", scale=0.1)
+    voltage: RegisterSpec = RegisterSpec(address=1, table="input", scale=0.01)
+    current: RegisterSpec = RegisterSpec(address=2, table="input", signed=True, scale=0.01)
+    temperature: RegisterSpec = RegisterSpec(address=3, table="input", signed=True, scale=0.1)
+
+    def validate(self) -> None:
+        check_no_overlap(self.named_registers())
+
+    def named_registers(self) -> dict[str, RegisterSpec]:
+        """The map's registers by name."""
+        return {
+            "state_of_charge": self.state_of_charge,
+            "voltage": self.voltage,
+            "current": self.current,
+            "temperature": self.temperature,
+        }
+
+
+def check_no_overlap(registers: dict[str, RegisterSpec]) -> None:
+    """Raise ValueError when two named registers share an address in one table."""
+    owner: dict[tuple[str, int], str] = {}
+    for name, spec in registers.items():
+        for address in range(spec.address, spec.address + spec.count):
+            other = owner.setdefault((spec.table, address), name)
+            if other != name:
+                raise ValueError(
+                    f"{name} and {other} overlap at {spec.table} register {address}"
+                )
+
+
+@dataclass(frozen=True)
+class ReadSpan:
+    """One read request covering several named registers of one table."""
+
+    table: Table
+    address: int
+    count: int
+    names: tuple[str, ...]
+
+
+def plan_reads(
+    registers: dict[str, RegisterSpec], names: Iterable[str], max_gap: int = 0, max_count: int = 120
+) -> list[ReadSpan]:
+    """Group registers into as few read requests as possible.
+
+    Registers closer than ``max_gap`` unmapped addresses share a request; 0 (the default) merges
+    only adjacent ones, since many devices refuse reads that touch an unmapped address.
+    """
+    spans: list[ReadSpan] = []
+    by_table: dict[str, list[str]] = {}
+    for name in names:
+        by_table.setdefault(registers[name].table, []).append(name)
+    for table, table_names in by_table.items():
+        table_names.sort(key=lambda name: registers[name].address)
+        start = end = -1
+        members: list[str] = []
+        for name in table_names:
+            spec = registers[name]
+            spec_end = spec.address + spec.count
+            if members and spec.address - end <= max_gap and spec_end - start <= max_count:
+                end = max(end, spec_end)
+                members.append(name)
+                continue
+            if members:
+                spans.append(ReadSpan(table, start, end - start, tuple(members)))  # type: ignore[arg-type]
+            start, end, members = spec.address, spec_end, [name]
+        if members:
+            spans.append(ReadSpan(table, start, end - start, tuple(members)))  # type: ignore[arg-type]
+    return spans

@@ -1,0 +1,503 @@
+"""Simulated Modbus peers: a velocity drive and a BMS, served by pymodbus over TCP or RTU.
+
+The register layout comes from the same :class:`DriveRegisterMap` / :class:`BatteryRegisterMap`
+the driver uses, so a config entry for a new device also gives its simulator. Built on
+pymodbus 3.16's ``SimDevice`` / ``SimData`` (the non-deprecated datastore); the model is
+integrated lazily on each access, so no task ticks while nobody asks.
+
+Behaviour of the drive:
+
+- control word bit ``control_enable_bit`` enables, ``control_quick_stop_bit`` brakes at the
+  quick-stop ramp, a rising edge of ``control_fault_reset_bit`` clears a fault;
+- actual speed ramps toward the setpoint at ``acceleration_rpm_s``; disabled, it coasts down
+  at the same rate; a fault, a stall (``stall``) or quick stop bring it to zero;
+- the status word reports enabled / quick stop / fault bits, the fault-code register the code;
+- no write for ``watchdog_s`` while enabled → fault ``COMM_TIMEOUT_FAULT`` (as real VFDs do);
+- exception codes: an address outside the map → 0x02 (illegal data address); a write to a
+  read-only register → 0x02 (pymodbus's read-only convention); a setpoint beyond
+  ``max_rpm`` → 0x03 (illegal data value); ``device_failure`` set → 0x04;
+- fault injection: :meth:`SimulatedDrive.inject_fault`, ``stall``; on the server ``silent``
+  (requests are swallowed) and ``delay_s`` (answers come late).
+
+Command line (a later ``ladder sim`` verb calls :func:`main`)::
+
+    python -m drivers.modbus.sim drive --tcp 127.0.0.1:5020
+    python -m drivers.modbus.sim bms --rtu /tmp/ttyB
+
+It prints ``ready <address>`` once serving, then reads commands on stdin (``fault <code>``,
+``reset``, ``stall on|off``, ``silent on|off``, ``delay <ms>``) until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from pymodbus.constants import ExcCodes
+from pymodbus.framer import FramerType
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from drivers.modbus.registers import BatteryRegisterMap, DriveRegisterMap, RegisterSpec
+
+logger = logging.getLogger("ladder.drivers.modbus.sim")
+
+COMM_TIMEOUT_FAULT = 0x7500
+_HOLDING_CODES = {3, 6, 16, 22, 23}
+
+
+def _layout(registers: dict[str, RegisterSpec]) -> tuple[list[SimData], list[SimData]]:
+    holding: list[SimData] = []
+    inputs: list[SimData] = []
+    for spec in registers.values():
+        block = holding if spec.table == "holding" else inputs
+        block.append(
+            SimData(
+                address=spec.address,
+                count=spec.count,
+                datatype=DataType.REGISTERS,
+                readonly=not spec.writable,
+            )
+        )
+    # SimDevice needs every table non-empty; a lone invalid register answers 0x02 like a gap.
+    empty_marker = [SimData(address=0xFFFE, datatype=DataType.INVALID)]
+    return holding or empty_marker, inputs or empty_marker
+
+
+def _bit_tables() -> tuple[list[SimData], list[SimData]]:
+    # The drive has no coils or discrete inputs, but SimDevice wants one block of each.
+    return [SimData(address=0, values=False, datatype=DataType.BITS)], [
+        SimData(address=0, values=False, datatype=DataType.BITS)
+    ]
+
+
+class _Peer:
+    """Shared plumbing: publish model values into the register block on each access."""
+
+    registers: dict[str, RegisterSpec]
+
+    def __init__(self, device_id: int) -> None:
+        self.device_id = device_id
+        self.lock = threading.Lock()
+        self.device_failure = False
+        self.accesses = 0
+
+    def values(self) -> dict[str, float]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def raw_values(self) -> dict[str, int]:
+        """Raw integers to publish, for registers given as raw words (status, codes)."""
+        return {}
+
+    def on_write(self, words: dict[str, list[int]]) -> ExcCodes | None:
+        return None
+
+    def device(self) -> SimDevice:
+        holding, inputs = _layout(self.registers)
+        coils, discrete = _bit_tables()
+        return SimDevice(
+            id=self.device_id, simdata=(coils, discrete, holding, inputs), action=self._action
+        )
+
+    async def _action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        table = "holding" if function_code in _HOLDING_CODES else "input"
+        with self.lock:
+            self.accesses += 1
+            if self.device_failure:
+                return ExcCodes.DEVICE_FAILURE
+            if set_values is not None and table == "holding":
+                words: dict[str, list[int]] = {}
+                end = address + len(set_values)
+                for name, spec in self.registers.items():
+                    if spec.table == "holding" and address <= spec.address and spec.address + spec.count <= end:
+                        offset = spec.address - address
+                        words[name] = [int(v) for v in set_values[offset : offset + spec.count]]
+                result = self.on_write(words)
+                if result is not None:
+                    return result
+            values = self.values()
+            raw = self.raw_values()
+            for name, spec in self.registers.items():
+                if spec.table != table or (name not in values and name not in raw):
+                    continue
+                if set_values is not None and spec.writable:
+                    continue
+                offset = spec.address - start_address
+                if 0 <= offset and offset + spec.count <= len(registers):
+                    encoded = spec.encode_raw(raw[name]) if name in raw else spec.encode(values[name])
+                    registers[offset : offset + spec.count] = encoded
+        return None
+
+
+@dataclass
+class DriveDynamics:
+    """The simulated drive's physical limits."""
+
+    acceleration_rpm_s: float = 3000.0
+    quick_stop_rpm_s: float = 12000.0
+    max_rpm: float = 6000.0
+    watchdog_s: float = 1.0
+
+
+class SimulatedDrive(_Peer):
+    """A velocity drive's register behaviour (see the module docstring)."""
+
+    def __init__(
+        self,
+        registers: DriveRegisterMap | None = None,
+        dynamics: DriveDynamics | None = None,
+        device_id: int = 1,
+        clock=time.monotonic,
+    ) -> None:
+        super().__init__(device_id)
+        self.register_map = registers or DriveRegisterMap()
+        self.registers = self.register_map.named_registers()
+        self.dynamics = dynamics or DriveDynamics()
+        self._clock = clock
+        self._last_step = clock()
+        self._last_write = clock()
+        self.control = 0
+        self.setpoint_rpm = 0.0
+        self.actual_rpm = 0.0
+        self.fault_code = 0
+        self.stall = False
+        self.writes = 0
+
+    def _bit(self, word: int, bit: int) -> bool:
+        return bool(word & (1 << bit))
+
+    def inject_fault(self, code: int) -> None:
+        """Put the drive in FAULT with ``code`` (it brakes to zero)."""
+        with self.lock:
+            self._step()
+            self.fault_code = code
+
+    @property
+    def enabled(self) -> bool:
+        """Power stage on (enable bit set and no fault)."""
+        return self._bit(self.control, self.register_map.control_enable_bit) and not self.fault_code
+
+    def _step(self) -> None:
+        now = self._clock()
+        elapsed = max(0.0, now - self._last_step)
+        self._last_step = now
+        dynamics = self.dynamics
+        if self.enabled and now - self._last_write > dynamics.watchdog_s:
+            logger.warning("sim drive: no write for %.2f s, communication fault", dynamics.watchdog_s)
+            self.fault_code = COMM_TIMEOUT_FAULT
+        quick_stop = self._bit(self.control, self.register_map.control_quick_stop_bit)
+        if self.enabled and not quick_stop and not self.stall:
+            target, rate = self.setpoint_rpm, dynamics.acceleration_rpm_s
+        elif self.fault_code or quick_stop or self.stall:
+            target, rate = 0.0, dynamics.quick_stop_rpm_s
+        else:
+            target, rate = 0.0, dynamics.acceleration_rpm_s
+        change = max(-rate * elapsed, min(rate * elapsed, target - self.actual_rpm))
+        self.actual_rpm += change
+
+    def values(self) -> dict[str, float]:
+        self._step()
+        return {"actual": self.actual_rpm}
+
+    def raw_values(self) -> dict[str, int]:
+        register_map = self.register_map
+        status = 0
+        if self.fault_code:
+            status |= 1 << register_map.status_fault_bit
+        elif self.enabled:
+            status |= 1 << register_map.status_enabled_bit
+            if self._bit(self.control, register_map.control_quick_stop_bit):
+                status |= 1 << register_map.status_quick_stop_bit
+        return {"status": status, "fault_code": self.fault_code}
+
+    def on_write(self, words: dict[str, list[int]]) -> ExcCodes | None:
+        self._step()
+        if "setpoint" in words:
+            rpm = self.registers["setpoint"].decode(words["setpoint"])
+            if abs(rpm) > self.dynamics.max_rpm:
+                return ExcCodes.ILLEGAL_VALUE
+            self.setpoint_rpm = rpm
+        if "control" in words:
+            control = self.registers["control"].decode_raw(words["control"])
+            reset_bit = self.register_map.control_fault_reset_bit
+            if self._bit(control, reset_bit) and not self._bit(self.control, reset_bit):
+                self.fault_code = 0
+            self.control = control
+        self._last_write = self._clock()
+        self.writes += 1
+        return None
+
+
+class SimulatedBattery(_Peer):
+    """A BMS: state of charge falls with the drawn current; voltage sags with SoC and load.
+
+    ``load_a`` is the current the cart draws; the model integrates charge between accesses.
+    """
+
+    def __init__(
+        self,
+        registers: BatteryRegisterMap | None = None,
+        capacity_ah: float = 40.0,
+        cells: int = 13,
+        state_of_charge: float = 90.0,
+        load_a: float = 8.0,
+        device_id: int = 2,
+        clock=time.monotonic,
+        time_scale: float = 1.0,
+    ) -> None:
+        super().__init__(device_id)
+        self.register_map = registers or BatteryRegisterMap()
+        self.registers = self.register_map.named_registers()
+        self.capacity_ah = capacity_ah
+        self.cells = cells
+        self.state_of_charge = state_of_charge
+        self.load_a = load_a
+        self.temperature_c = 25.0
+        self.internal_resistance_ohm = 0.05
+        self.time_scale = time_scale
+        self._clock = clock
+        self._last_step = clock()
+
+    def _step(self) -> None:
+        now = self._clock()
+        hours = max(0.0, now - self._last_step) * self.time_scale / 3600.0
+        self._last_step = now
+        used_percent = self.load_a * hours / self.capacity_ah * 100.0
+        self.state_of_charge = max(0.0, min(100.0, self.state_of_charge - used_percent))
+        # Heats with I^2 R, cools toward 25 °C with a time constant of about 10 minutes.
+        heat = self.load_a**2 * self.internal_resistance_ohm * hours * 3600 / 2000.0
+        cooling = (self.temperature_c - 25.0) * min(1.0, hours * 6.0)
+        self.temperature_c += heat - cooling
+
+    def open_circuit_voltage(self) -> float:
+        """Per-pack voltage of a Li-ion pack at the present SoC (a piecewise-linear curve)."""
+        points = [(0, 3.0), (10, 3.45), (20, 3.6), (50, 3.75), (80, 3.95), (100, 4.15)]
+        soc = self.state_of_charge
+        for (soc_low, volt_low), (soc_high, volt_high) in zip(points, points[1:]):
+            if soc <= soc_high:
+                per_cell = volt_low + (volt_high - volt_low) * (soc - soc_low) / (soc_high - soc_low)
+                return per_cell * self.cells
+        return points[-1][1] * self.cells
+
+    def values(self) -> dict[str, float]:
+        self._step()
+        return {
+            "state_of_charge": self.state_of_charge,
+            "voltage": self.open_circuit_voltage() - self.load_a * self.internal_resistance_ohm,
+            "current": self.load_a,
+            "temperature": self.temperature_c,
+        }
+
+
+class SimulatedModbusServer:
+    """Serves one or more simulated peers over TCP (loopback) or RTU, on its own thread.
+
+    ``silent`` swallows every answer (a dead device on a live link); ``delay_s`` delays answers.
+    """
+
+    def __init__(
+        self,
+        peers: Sequence[_Peer],
+        *,
+        tcp: tuple[str, int] | None = None,
+        rtu_port: str | None = None,
+        baudrate: int = 115200,
+    ) -> None:
+        if (tcp is None) == (rtu_port is None):
+            raise ValueError("give exactly one of tcp=(host, port) or rtu_port=PATH")
+        self.peers = list(peers)
+        self.tcp = tcp
+        self.rtu_port = rtu_port
+        self.baudrate = baudrate
+        self.silent = False
+        self.delay_s = 0.0
+        self.address = ""
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopped: asyncio.Event | None = None
+        self._error: BaseException | None = None
+
+    def _trace_packet(self, sending: bool, data: bytes) -> bytes:
+        if sending and self.silent:
+            return b""
+        return data
+
+    async def _serve(self) -> None:
+        devices = [peer.device() for peer in self.peers]
+        for peer, device in zip(self.peers, devices):
+            device.action = self._delayed(peer)
+        if self.tcp is not None:
+            server = ModbusTcpServer(devices, address=self.tcp, trace_packet=self._trace_packet)
+        else:
+            server = ModbusSerialServer(
+                devices, framer=FramerType.RTU, port=self.rtu_port, baudrate=self.baudrate,
+                trace_packet=self._trace_packet,
+            )
+        self._stopped = asyncio.Event()
+        await server.serve_forever(background=True)
+        if self.tcp is not None:
+            host, port = self.tcp
+            if port == 0:
+                port = server.transport.sockets[0].getsockname()[1]
+            self.address = f"tcp://{host}:{port}"
+            self.tcp = (host, port)
+        else:
+            self.address = f"rtu:{self.rtu_port}"
+        self._ready.set()
+        try:
+            await self._stopped.wait()
+        finally:
+            await server.shutdown()
+
+    def _delayed(self, peer: _Peer):
+        async def action(*arguments):
+            if self.delay_s > 0:
+                await asyncio.sleep(self.delay_s)
+            return await peer._action(*arguments)
+
+        return action
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as error:  # reported to start()
+            self._error = error
+            self._ready.set()
+        finally:
+            loop.close()
+
+    @property
+    def port(self) -> int:
+        """The TCP port served (after start())."""
+        assert self.tcp is not None
+        return self.tcp[1]
+
+    def start(self, timeout_s: float = 5.0) -> SimulatedModbusServer:
+        """Start serving; returns once the server accepts requests."""
+        self._ready.clear()
+        self._error = None
+        self._thread = threading.Thread(target=self._run, name="modbus-sim", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise TimeoutError(f"simulated Modbus server did not start within {timeout_s} s")
+        if self._error is not None:
+            raise RuntimeError(f"simulated Modbus server failed: {self._error}") from self._error
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop serving (connected clients are dropped); idempotent."""
+        if self._thread is None:
+            return
+        loop, stopped = self._loop, self._stopped
+        if loop is not None and stopped is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(stopped.set)
+            except RuntimeError:
+                pass
+        self._thread.join(timeout_s)
+        self._thread = None
+
+    def __enter__(self) -> SimulatedModbusServer:
+        return self.start()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+
+def _apply_command(line: str, server: SimulatedModbusServer) -> str:
+    words = line.split()
+    if not words:
+        return ""
+    drives = [peer for peer in server.peers if isinstance(peer, SimulatedDrive)]
+    verb, arguments = words[0], words[1:]
+    try:
+        if verb == "fault" and drives:
+            for drive in drives:
+                drive.inject_fault(int(arguments[0], 0))
+        elif verb == "reset" and drives:
+            for drive in drives:
+                drive.inject_fault(0)
+        elif verb == "stall" and drives:
+            for drive in drives:
+                drive.stall = arguments[0] == "on"
+        elif verb == "silent":
+            server.silent = arguments[0] == "on"
+        elif verb == "delay":
+            server.delay_s = float(arguments[0]) / 1000.0
+        else:
+            return f"error unknown command {line!r}"
+    except (IndexError, ValueError):
+        return f"error bad arguments in {line!r}"
+    return f"ok {line}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a simulated drive or BMS until SIGTERM/SIGINT (see the module docstring)."""
+    parser = argparse.ArgumentParser(prog="python -m drivers.modbus.sim", description=__doc__.split("\n")[0])
+    parser.add_argument("peer", choices=["drive", "bms", "both"], help="what to simulate")
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--tcp", metavar="HOST:PORT", help="serve Modbus TCP here (port 0: any)")
+    where.add_argument("--rtu", metavar="PATH", help="serve Modbus RTU on this serial port / pty")
+    parser.add_argument("--baudrate", type=int, default=115200)
+    parser.add_argument("--drive-id", type=int, default=1)
+    parser.add_argument("--bms-id", type=int, default=2)
+    parser.add_argument("--acceleration", type=float, default=3000.0, help="rpm/s")
+    arguments = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+
+    peers: list[_Peer] = []
+    if arguments.peer in ("drive", "both"):
+        peers.append(SimulatedDrive(dynamics=DriveDynamics(acceleration_rpm_s=arguments.acceleration), device_id=arguments.drive_id))
+    if arguments.peer in ("bms", "both"):
+        peers.append(SimulatedBattery(device_id=arguments.bms_id))
+    if arguments.tcp:
+        host, _, port_text = arguments.tcp.rpartition(":")
+        try:
+            tcp = (host or "127.0.0.1", int(port_text))
+        except ValueError:
+            parser.error(f"--tcp: expected HOST:PORT, got {arguments.tcp!r}")
+        server = SimulatedModbusServer(peers, tcp=tcp)
+    else:
+        server = SimulatedModbusServer(peers, rtu_port=arguments.rtu, baudrate=arguments.baudrate)
+    done = threading.Event()
+    for signal_number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signal_number, lambda *_: done.set())
+    try:
+        server.start()
+    except (RuntimeError, TimeoutError) as error:
+        print(f"error {error}", file=sys.stderr, flush=True)
+        return 1
+    print(f"ready {server.address}", flush=True)
+
+    def read_commands() -> None:
+        for line in sys.stdin:
+            reply = _apply_command(line.strip(), server)
+            if reply:
+                print(reply, flush=True)
+
+    threading.Thread(target=read_commands, name="sim-commands", daemon=True).start()
+    done.wait()
+    server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
