@@ -1,0 +1,180 @@
+"""Fixtures for the Modbus tests: simulated servers in-process and in a subprocess, pty pairs."""
+
+from __future__ import annotations
+
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from drivers.base import DriveState
+from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
+from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
+from drivers.serial.ptypair import PtyPair
+
+REPO = Path(__file__).resolve().parents[2]
+TICK_S = 0.02
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def run_at_50hz(seconds: float, body: Callable[[int], bool | None]) -> list[float]:
+    """Call ``body(tick)`` every 20 ms to absolute deadlines until it returns True or time is up.
+
+    Returns each call's duration in seconds. This is the test's own control loop (a stand-in for
+    the Ladder host), so its sleeping is timing, not synchronisation.
+    """
+    durations: list[float] = []
+    start = time.monotonic()
+    tick = 0
+    while time.monotonic() - start < seconds:
+        began = time.perf_counter()
+        done = body(tick)
+        durations.append(time.perf_counter() - began)
+        if done:
+            break
+        tick += 1
+        delay = start + tick * TICK_S - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    return durations
+
+
+@pytest.fixture
+def sim_drive() -> SimulatedDrive:
+    return SimulatedDrive()
+
+
+@pytest.fixture
+def tcp_server(sim_drive: SimulatedDrive) -> Iterator[SimulatedModbusServer]:
+    with SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", 0)) as server:
+        yield server
+
+
+@pytest.fixture
+def tcp_drive(tcp_server: SimulatedModbusServer) -> Iterator[ModbusDrive]:
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": tcp_server.port}})
+    )
+    drive.open()
+    yield drive
+    drive.close()
+
+
+@pytest.fixture
+def pty_pair(tmp_path: Path) -> Iterator[PtyPair]:
+    with PtyPair(tmp_path, "rtu") as pair:
+        yield pair
+
+
+class SimProcess:
+    """``python -m drivers.modbus.sim ...`` in a subprocess, started once it printed ``ready``."""
+
+    def __init__(self, *arguments: str) -> None:
+        self.arguments = arguments
+        self.process: subprocess.Popen[str] | None = None
+        self.lines: queue.Queue[str] = queue.Queue()
+
+    def start(self, timeout_s: float = 20.0) -> SimProcess:
+        environment = dict(os.environ, PYTHONPATH=str(REPO))
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "drivers.modbus.sim", *self.arguments],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, cwd=REPO, env=environment,
+        )
+        process = self.process
+        threading.Thread(target=self._pump, args=(process,), daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                self.kill()
+                raise TimeoutError(f"sim {self.arguments} printed no ready line") from None
+            if line.startswith("ready"):
+                return self
+            if line == "":  # the process ended
+                raise RuntimeError(f"sim {self.arguments} exited before ready")
+
+    def _pump(self, process: subprocess.Popen[str]) -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            self.lines.put(line.strip())
+        self.lines.put("")
+
+    def command(self, line: str, timeout_s: float = 5.0) -> str:
+        assert self.process is not None and self.process.stdin is not None
+        self.process.stdin.write(line + "\n")
+        self.process.stdin.flush()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            reply = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            if reply.startswith(("ok", "error")):
+                return reply
+
+    def kill(self) -> None:
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait(10)
+            self.process = None
+
+
+@pytest.fixture
+def sim_process_factory() -> Iterator[Callable[..., SimProcess]]:
+    started: list[SimProcess] = []
+
+    def make(*arguments: str) -> SimProcess:
+        process = SimProcess(*arguments)
+        started.append(process)
+        return process
+
+    yield make
+    for process in started:
+        process.kill()
+
+
+class DriveLoop:
+    """The test's 50 Hz control loop over one drive (a stand-in for the Ladder host)."""
+
+    run = staticmethod(run_at_50hz)
+
+    @staticmethod
+    def tick(drive: ModbusDrive) -> None:
+        drive.read()
+        drive.write()
+
+    def until(self, drive: ModbusDrive, condition: Callable[[], bool], seconds: float) -> list[float]:
+        """Tick ``drive`` until ``condition()`` holds after a tick, or ``seconds`` pass."""
+        return run_at_50hz(seconds, lambda _tick: self.tick(drive) or condition())
+
+    def reach_speed(self, drive: ModbusDrive, rpm: float, seconds: float = 5.0) -> list[float]:
+        """Enable, command ``rpm`` and tick until the drive reports it (within 1 rpm)."""
+        drive.enable()
+        drive.set_velocity(rpm)
+        return self.until(
+            drive,
+            lambda: drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0,
+            seconds,
+        )
+
+
+@pytest.fixture
+def loop() -> DriveLoop:
+    return DriveLoop()
+
+
+@pytest.fixture
+def tcp_port() -> int:
+    """A TCP port free on loopback just now."""
+    return free_tcp_port()

@@ -1,0 +1,174 @@
+"""The Modbus drive against the simulated drive: TCP on loopback, RTU on a pty pair."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers.base import DriveNotFoundError, DriveState
+from drivers.config import ConfigError
+from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
+from drivers.modbus.registers import ModbusExceptionError
+from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
+
+# A tick only hands over commands and picks up results: bounded far below the 20 ms interval
+# (a generous margin for a busy 2-core machine; bench/ has the tight figures).
+TICK_BUDGET_S = 0.005
+
+
+def test_tcp_50hz_loop_drives_to_speed_and_reads_it_back(
+    loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
+) -> None:
+    durations = loop.reach_speed(tcp_drive, 1500.0)
+    assert tcp_drive.state is DriveState.ENABLED
+    assert tcp_drive.actual_velocity == pytest.approx(1500.0, abs=1.0)
+    assert sim_drive.setpoint_rpm == pytest.approx(1500.0)
+    # 3000 rpm/s: 0.5 s of ramp, so the loop saw intermediate speeds, not a jump.
+    assert len(durations) >= 20
+    assert max(durations) < TICK_BUDGET_S
+    tcp_drive.set_velocity(-800.0)
+    loop.reach_speed(tcp_drive, -800.0)
+    assert tcp_drive.actual_velocity == pytest.approx(-800.0, abs=1.0)
+    assert tcp_drive.diagnostics()["errors"] == 0
+
+
+@pytest.mark.timeout(60)
+def test_rtu_on_pty_50hz_loop_drives_to_speed(loop, pty_pair, sim_drive: SimulatedDrive) -> None:
+    with SimulatedModbusServer([sim_drive], rtu_port=pty_pair.device_end, baudrate=115200):
+        drive = ModbusDrive(
+            ModbusDriveSettings.from_mapping(
+                {"name": "rtu-vfd", "link": {"transport": "rtu", "serial_port": pty_pair.driver_end}}
+            )
+        )
+        drive.open()
+        try:
+            durations = loop.reach_speed(drive, 1200.0)
+            assert drive.actual_velocity == pytest.approx(1200.0, abs=1.0)
+            assert max(durations) < TICK_BUDGET_S
+            assert drive.diagnostics()["errors"] == 0
+        finally:
+            drive.close()
+        assert sim_drive.control == 0 and sim_drive.setpoint_rpm == 0.0
+
+
+@pytest.mark.timeout(90)
+def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(loop, sim_process_factory, tcp_port: int) -> None:
+    port = tcp_port
+    server = sim_process_factory("drive", "--tcp", f"127.0.0.1:{port}").start()
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping(
+            {"name": "vfd", "link": {"port": port, "reconnect_max_s": 0.5}}
+        )
+    )
+    drive.open()
+    try:
+        loop.reach_speed(drive, 1000.0)
+        assert drive.state is DriveState.ENABLED
+        server.kill()
+
+        durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
+        assert drive.state is DriveState.OFFLINE
+        assert drive.actual_velocity == 0.0
+        # Keep ticking while it is down: every tick stays short, errors are counted and shown.
+        durations += loop.until(drive, lambda: False, 1.0)
+        assert max(durations) < TICK_BUDGET_S
+        down = drive.diagnostics()
+        assert down["online"] is False and down["link_errors"] >= 1
+        assert down["last_error"] and "vfd" in down["last_error"]
+
+        sim_process_factory("drive", "--tcp", f"127.0.0.1:{port}").start()
+        durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
+        assert drive.state is DriveState.ENABLED
+        assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
+        assert max(durations) < TICK_BUDGET_S
+        assert drive.diagnostics()["reconnects"] >= 1
+    finally:
+        drive.close()
+
+
+def test_silent_and_slow_server_never_block_the_tick(
+    loop, tcp_drive: ModbusDrive, tcp_server: SimulatedModbusServer
+) -> None:
+    loop.reach_speed(tcp_drive, 500.0)
+    tcp_server.silent = True
+    durations = loop.until(tcp_drive, lambda: tcp_drive.state is DriveState.OFFLINE, 3.0)
+    assert tcp_drive.state is DriveState.OFFLINE
+    assert tcp_drive.diagnostics()["link_errors"] >= 1
+    tcp_server.silent = False
+    tcp_server.delay_s = 0.03  # answers later than a tick
+    durations += loop.reach_speed(tcp_drive, 700.0, seconds=10.0)
+    assert tcp_drive.actual_velocity == pytest.approx(700.0, abs=1.0)
+    assert max(durations) < TICK_BUDGET_S
+
+
+def test_exception_responses_are_typed_errors_naming_register_and_reason(
+    loop, tcp_drive: ModbusDrive, tcp_server: SimulatedModbusServer, sim_drive: SimulatedDrive
+) -> None:
+    with pytest.raises(ModbusExceptionError) as read_only:
+        tcp_drive.write_register("actual", 100.0)
+    assert (read_only.value.register, read_only.value.address, read_only.value.code) == ("actual", 10, 2)
+    assert "illegal data address" in str(read_only.value) and "vfd" in str(read_only.value)
+
+    with pytest.raises(ModbusExceptionError) as out_of_range:
+        tcp_drive.write_register("setpoint", 9000.0)
+    assert (out_of_range.value.register, out_of_range.value.code) == ("setpoint", 3)
+    assert "illegal data value" in str(out_of_range.value)
+
+    # In the cyclic exchange a refusal is counted and kept, and the loop goes on.
+    sim_drive.device_failure = True
+    loop.until(tcp_drive, lambda: tcp_drive.diagnostics()["device_errors"] >= 3, 2.0)
+    error = tcp_drive.last_error
+    assert isinstance(error, ModbusExceptionError) and error.code == 4
+    assert "server device failure" in tcp_drive.diagnostics()["last_error"]
+    sim_drive.device_failure = False
+
+
+def test_register_map_with_an_unmapped_address_is_refused_at_open(
+    tcp_server: SimulatedModbusServer,
+) -> None:
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping(
+            {"link": {"port": tcp_server.port}, "registers": {"status": {"address": 40}}}
+        )
+    )
+    with pytest.raises(ModbusExceptionError) as refused:
+        drive.open()
+    assert refused.value.register == "status" and refused.value.address == 40
+    drive.close()
+
+
+def test_open_with_no_server_names_the_drive_and_address(tcp_port: int) -> None:
+    port = tcp_port
+    drive = ModbusDrive(ModbusDriveSettings.from_mapping({"name": "nobody", "link": {"port": port}}))
+    with pytest.raises(DriveNotFoundError, match=rf"nobody.*127\.0\.0\.1:{port}"):
+        drive.open()
+    drive.close()
+
+
+def test_fault_bit_is_reported_and_reset_by_an_edge(
+    loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
+) -> None:
+    loop.reach_speed(tcp_drive, 300.0)
+    sim_drive.inject_fault(0x2310)
+    loop.until(tcp_drive, lambda: tcp_drive.state is DriveState.FAULT, 2.0)
+    assert tcp_drive.state is DriveState.FAULT
+    assert tcp_drive.fault is not None and tcp_drive.fault.code == 0x2310
+    tcp_drive.reset_fault()
+    durations = loop.reach_speed(tcp_drive, 300.0)
+    assert tcp_drive.state is DriveState.ENABLED and tcp_drive.fault is None
+    assert max(durations) < TICK_BUDGET_S
+
+
+@pytest.mark.parametrize(
+    ("mapping", "named"),
+    [
+        ({"link": {"port": 70000}}, "port"),
+        ({"link": {"transport": "rtu"}}, "serial_port"),
+        ({"registers": {"setpoint": {"address": 1, "width": 24}}}, "width"),
+        ({"registers": {"actual": {"address": 0}}}, "overlap"),
+        ({"registers": {"control": {"address": 0}}}, "control"),
+        ({"speed": 3}, "speed"),
+    ],
+)
+def test_bad_settings_are_clear_errors(mapping: dict, named: str) -> None:
+    with pytest.raises(ConfigError, match=named):
+        ModbusDriveSettings.from_mapping(mapping, "cart.toml [drives.left]")
