@@ -1,0 +1,22 @@
+"""CANopen drivers: a CiA 402 velocity drive, a BMS battery, and their simulated peers.
+
+:class:`CanOpenNetwork` owns one bus (SYNC, controller heartbeat, supervision records);
+:class:`Cia402Drive` and :class:`CanOpenBattery` attach to it. :mod:`drivers.canopen.sim` holds
+the simulated drive and BMS (``python -m drivers.canopen.sim``).
+"""
+
+from drivers.canopen.drive import Cia402Drive
+from drivers.canopen.network import CanOpenNetwork
+from drivers.canopen.settings import (
+    CanOpenBatterySettings,
+    CanOpenNetworkSettings,
+    Cia402DriveSettings,
+)
+
+__all__ = [
+    "CanOpenBatterySettings",
+    "CanOpenNetwork",
+    "CanOpenNetworkSettings",
+    "Cia402Drive",
+    "Cia402DriveSettings",
+]

@@ -1,0 +1,156 @@
+"""The CiA 402 drive state machine: statusword decoding and the controlword that moves one step.
+
+Pure functions, no bus: the master driver (:mod:`drivers.canopen.drive`) and the simulated drive
+(:mod:`drivers.canopen.sim`) share these definitions, so both read the standard the same way.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from drivers.base import DriveState, WantedState
+
+
+class Cia402State(enum.Enum):
+    """The states of the CiA 402 power drive state machine."""
+
+    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY_TO_SWITCH_ON = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION_ACTIVE = "fault reaction active"
+    FAULT = "fault"
+
+
+class Controlword(enum.IntEnum):
+    """Controlword commands (the bits that select a transition)."""
+
+    DISABLE_VOLTAGE = 0x0000
+    QUICK_STOP = 0x0002
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007
+    ENABLE_OPERATION = 0x000F
+    FAULT_RESET = 0x0080
+
+
+FAULT_RESET_BIT = 0x0080
+TARGET_REACHED_BIT = 0x0400
+REMOTE_BIT = 0x0200
+VOLTAGE_ENABLED_BIT = 0x0010
+
+# (mask, value) pairs from the statusword table of CiA 402 part 2.
+_STATUSWORD_PATTERNS: tuple[tuple[int, int, Cia402State], ...] = (
+    (0x004F, 0x0000, Cia402State.NOT_READY_TO_SWITCH_ON),
+    (0x004F, 0x0040, Cia402State.SWITCH_ON_DISABLED),
+    (0x006F, 0x0021, Cia402State.READY_TO_SWITCH_ON),
+    (0x006F, 0x0023, Cia402State.SWITCHED_ON),
+    (0x006F, 0x0027, Cia402State.OPERATION_ENABLED),
+    (0x006F, 0x0007, Cia402State.QUICK_STOP_ACTIVE),
+    (0x004F, 0x000F, Cia402State.FAULT_REACTION_ACTIVE),
+    (0x004F, 0x0008, Cia402State.FAULT),
+)
+
+#: The statusword a drive shows in each state (state bits only; remote and voltage bits added by
+#: the simulated drive).
+STATUSWORD_OF_STATE: dict[Cia402State, int] = {
+    Cia402State.NOT_READY_TO_SWITCH_ON: 0x0000,
+    Cia402State.SWITCH_ON_DISABLED: 0x0040,
+    Cia402State.READY_TO_SWITCH_ON: 0x0021,
+    Cia402State.SWITCHED_ON: 0x0023,
+    Cia402State.OPERATION_ENABLED: 0x0027,
+    Cia402State.QUICK_STOP_ACTIVE: 0x0007,
+    Cia402State.FAULT_REACTION_ACTIVE: 0x000F,
+    Cia402State.FAULT: 0x0008,
+}
+
+
+def decode_statusword(statusword: int) -> Cia402State | None:
+    """The CiA 402 state a statusword shows, or None for a pattern the standard does not define."""
+    for mask, value, state in _STATUSWORD_PATTERNS:
+        if statusword & mask == value:
+            return state
+    return None
+
+
+def next_controlword(
+    state: Cia402State | None, wanted: WantedState, reset_fault: bool, previous: int
+) -> int:
+    """The controlword that moves a drive in ``state`` one transition toward ``wanted``.
+
+    ``reset_fault`` asks for a fault reset; it is sent as a rising edge of bit 7, so when the
+    ``previous`` controlword already had bit 7 set this returns a controlword with it clear first.
+    """
+    if state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE):
+        if reset_fault and state is Cia402State.FAULT and not previous & FAULT_RESET_BIT:
+            return Controlword.FAULT_RESET
+        return Controlword.DISABLE_VOLTAGE
+    if state is None or state is Cia402State.NOT_READY_TO_SWITCH_ON:
+        return Controlword.DISABLE_VOLTAGE
+    if wanted is WantedState.QUICK_STOP:
+        return Controlword.QUICK_STOP
+    if wanted is WantedState.DISABLED:
+        if state is Cia402State.QUICK_STOP_ACTIVE:
+            return Controlword.DISABLE_VOLTAGE
+        return Controlword.SHUTDOWN
+    # wanted ENABLED
+    if state is Cia402State.SWITCH_ON_DISABLED:
+        return Controlword.SHUTDOWN
+    if state is Cia402State.READY_TO_SWITCH_ON:
+        return Controlword.SWITCH_ON
+    if state is Cia402State.QUICK_STOP_ACTIVE:
+        # Transition 12 (to SWITCH ON DISABLED) exists on every drive; 16 is optional.
+        return Controlword.DISABLE_VOLTAGE
+    return Controlword.ENABLE_OPERATION
+
+
+def reduce_state(state: Cia402State | None, wanted: WantedState) -> DriveState:
+    """The :class:`DriveState` a host sees for a CiA 402 state and what it asked for."""
+    if state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE):
+        return DriveState.FAULT
+    if state is Cia402State.OPERATION_ENABLED:
+        return DriveState.ENABLED
+    if state is Cia402State.QUICK_STOP_ACTIVE:
+        return DriveState.QUICK_STOP
+    if wanted is WantedState.ENABLED:
+        return DriveState.ENABLING
+    return DriveState.DISABLED
+
+
+def transition(state: Cia402State, controlword: int, previous_controlword: int) -> Cia402State:
+    """Where a drive in ``state`` goes on ``controlword`` (the drive's side of the machine)."""
+    if state is Cia402State.FAULT:
+        rising = controlword & FAULT_RESET_BIT and not previous_controlword & FAULT_RESET_BIT
+        return Cia402State.SWITCH_ON_DISABLED if rising else state
+    if state in (Cia402State.FAULT_REACTION_ACTIVE, Cia402State.NOT_READY_TO_SWITCH_ON):
+        return state
+    if not controlword & 0x0002:  # disable voltage
+        return Cia402State.SWITCH_ON_DISABLED
+    if controlword & 0x0006 == 0x0002:  # quick stop
+        if state is Cia402State.OPERATION_ENABLED:
+            return Cia402State.QUICK_STOP_ACTIVE
+        if state is Cia402State.QUICK_STOP_ACTIVE:
+            return state
+        return Cia402State.SWITCH_ON_DISABLED
+    command = controlword & 0x000F
+    if command == Controlword.SHUTDOWN:
+        if state in (
+            Cia402State.SWITCH_ON_DISABLED,
+            Cia402State.SWITCHED_ON,
+            Cia402State.OPERATION_ENABLED,
+        ):
+            return Cia402State.READY_TO_SWITCH_ON
+        return state
+    if command == Controlword.SWITCH_ON:
+        if state in (Cia402State.READY_TO_SWITCH_ON, Cia402State.OPERATION_ENABLED):
+            return Cia402State.SWITCHED_ON
+        return state
+    if command == Controlword.ENABLE_OPERATION:
+        if state in (Cia402State.SWITCHED_ON, Cia402State.QUICK_STOP_ACTIVE):
+            return Cia402State.OPERATION_ENABLED
+        if state is Cia402State.READY_TO_SWITCH_ON:
+            # 0x0F contains "switch on": the standard allows 2 then 3 from one command.
+            return Cia402State.SWITCHED_ON
+        return state
+    return state

@@ -1,0 +1,544 @@
+"""A CiA 402 drive in profile velocity mode, driven tick by tick over SYNC-triggered PDOs.
+
+``open()`` (may block): NMT reset communication, wait for the boot-up (else
+:class:`~drivers.base.DriveNotFoundError` naming the node), SDO configuration (producer heartbeat
+0x1017, consumer heartbeat 0x1016 on the controller, mode 0x6060, RPDO 0x6040 + 0x60FF (+ 0x6060),
+TPDO 0x6041 + 0x606C (+ 0x6061), both synchronous), NMT start.
+
+Per tick (see :mod:`drivers.canopen.network` for the order across drives): ``read()`` takes the
+latest TPDO, the heartbeat age and queued EMCYs, with no bus access; ``write()`` sends one RPDO
+whose controlword moves the CiA 402 machine one step toward the wanted state; the network's
+``send_sync()`` follows. Nothing in ``read()``/``write()`` waits on the bus.
+
+Supervision: no heartbeat for ``heartbeat_timeout`` (1.5 periods by default, so a lost drive is
+seen within two) or an unexpected boot-up makes the drive OFFLINE, zeroes its velocity command and
+sets the wanted state to DISABLED. When it is heard again, a background thread resets its
+communication, configures and starts it again; it comes back DISABLED and is enabled again only
+when the host asks. An EMCY becomes the :class:`~drivers.base.DriveFault` (code and text) shown
+while the drive is in FAULT. Send errors are swallowed and counted (see the network module): they
+never raise out of ``write()``.
+
+Objects are looked up by index only, so any CiA 402 EDS with the standard objects works.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import struct
+import threading
+import time
+from typing import Any
+
+import canopen
+from canopen import objectdictionary as od_types
+
+from drivers.base import (
+    Drive,
+    DriveFault,
+    DriveNotFoundError,
+    DriverError,
+    DriveState,
+    WantedState,
+)
+from drivers.canopen.cia402 import (
+    Cia402State,
+    Controlword,
+    decode_statusword,
+    next_controlword,
+    reduce_state,
+)
+from drivers.canopen.network import (
+    NMT_OPERATIONAL_STATE,
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_START,
+    CanOpenNetwork,
+    EmergencyMessage,
+    configure_pdo,
+    pdo_entry,
+    sdo_download,
+)
+from drivers.canopen.settings import Cia402DriveSettings
+
+logger = logging.getLogger("ladder.drivers.canopen.drive")
+
+CONTROLWORD = 0x6040
+STATUSWORD = 0x6041
+MODES_OF_OPERATION = 0x6060
+MODES_OF_OPERATION_DISPLAY = 0x6061
+VELOCITY_ACTUAL = 0x606C
+TARGET_VELOCITY = 0x60FF
+CONSUMER_HEARTBEAT = 0x1016
+PRODUCER_HEARTBEAT = 0x1017
+REQUIRED_OBJECTS = (CONTROLWORD, STATUSWORD, TARGET_VELOCITY, VELOCITY_ACTUAL, PRODUCER_HEARTBEAT)
+
+_STRUCT_CODES = {
+    od_types.INTEGER8: "b",
+    od_types.INTEGER16: "h",
+    od_types.INTEGER32: "i",
+    od_types.UNSIGNED8: "B",
+    od_types.UNSIGNED16: "H",
+    od_types.UNSIGNED32: "I",
+}
+
+
+def load_object_dictionary(path: str, node_id: int, who: str) -> canopen.ObjectDictionary:
+    """Read an EDS; a :class:`DriverError` naming ``who`` and the file when it cannot."""
+    try:
+        return canopen.import_od(path, node_id)
+    except Exception as error:  # noqa: BLE001 - the EDS parser raises many types
+        raise DriverError(f"{who}: EDS file {path!r} could not be read: {error}") from error
+
+
+def struct_code(object_dictionary: canopen.ObjectDictionary, index: int, who: str) -> str:
+    """The struct format character of a mappable object, or a clear error."""
+    variable = object_dictionary[index]
+    code = _STRUCT_CODES.get(getattr(variable, "data_type", None))
+    if code is None:
+        raise DriverError(f"{who}: object 0x{index:04X} has a data type that cannot be mapped")
+    return code
+
+
+class Cia402Drive(Drive):
+    """A CiA 402 velocity drive on a :class:`CanOpenNetwork` (implements :class:`Drive`)."""
+
+    def __init__(self, network: CanOpenNetwork, settings: Cia402DriveSettings) -> None:
+        self.network = network
+        self.settings = settings
+        self.name = settings.display_name
+        self._who = f"CiA 402 drive '{self.name}' (node {settings.node_id})"
+        self._node: canopen.RemoteNode | None = None
+        self._watch: Any = None
+        self._opened = False
+        self._online = False
+        self._online_since = 0.0
+        self._offline_since = 0.0
+        self._bootups_seen = 0
+        self._rpdo: struct.Struct | None = None
+        self._rpdo_has_mode = False
+        self._tpdo: struct.Struct | None = None
+        self._tpdo_has_mode = False
+        self._latest_tpdo: tuple[bytes, float] | None = None
+        self._tpdo_received = threading.Event()
+        self._wanted = WantedState.DISABLED
+        self._command_rpm = 0.0
+        self._reset_requested = False
+        self._last_controlword = int(Controlword.DISABLE_VOLTAGE)
+        self._cia402_state: Cia402State | None = None
+        self._statusword: int | None = None
+        self._mode_display: int | None = None
+        self._actual_rpm = 0.0
+        self._state = DriveState.OFFLINE
+        self._fault: DriveFault | None = None
+        self._last_emergency: EmergencyMessage | None = None
+        self._emergency_history: collections.deque[EmergencyMessage] = collections.deque(maxlen=8)
+        self._recovery_thread: threading.Thread | None = None
+        self._recovery_result: BaseException | bool | None = None
+        self._next_recovery_at = 0.0
+        self._stats = collections.Counter[str]()
+        self._offline_reason: str | None = "not opened"
+
+    # -- opening and closing ----------------------------------------------------------------
+
+    def open(self) -> None:
+        """Boot, configure and start the drive; blocks up to a few boot/SDO timeouts."""
+        if self._opened:
+            return
+        settings = self.settings
+        self.network.open()
+        object_dictionary = load_object_dictionary(settings.eds, settings.node_id, self._who)
+        self._check_objects(object_dictionary)
+        self._build_pdo_layouts(object_dictionary)
+        node = self.network.remote_node(settings.node_id, object_dictionary)
+        node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout_s
+        self._node = node
+        self._watch = self.network.watch(settings.node_id)
+        self.network.subscribe(self._tpdo_cob_id, self._on_tpdo, f"TPDO of {self.name}")
+        self._boot_and_configure()
+        now = time.monotonic()
+        self._online = True
+        self._online_since = now
+        self._bootups_seen = self._watch.bootups
+        self._offline_reason = None
+        self._opened = True
+        logger.info("%s open on %s", self._who, self.network.description)
+
+    def _check_objects(self, object_dictionary: canopen.ObjectDictionary) -> None:
+        missing = [index for index in REQUIRED_OBJECTS if index not in object_dictionary]
+        pdo = [
+            0x1400 + self.settings.rpdo_number - 1,
+            0x1600 + self.settings.rpdo_number - 1,
+            0x1800 + self.settings.tpdo_number - 1,
+            0x1A00 + self.settings.tpdo_number - 1,
+        ]
+        missing += [index for index in pdo if index not in object_dictionary]
+        if missing:
+            names = ", ".join(f"0x{index:04X}" for index in missing)
+            raise DriverError(
+                f"{self._who}: EDS {self.settings.eds!r} lacks required object(s) {names}"
+            )
+
+    def _build_pdo_layouts(self, object_dictionary: canopen.ObjectDictionary) -> None:
+        who = self._who
+        self._rpdo_has_mode = MODES_OF_OPERATION in object_dictionary
+        self._tpdo_has_mode = MODES_OF_OPERATION_DISPLAY in object_dictionary
+        rpdo_objects = [CONTROLWORD, TARGET_VELOCITY] + (
+            [MODES_OF_OPERATION] if self._rpdo_has_mode else []
+        )
+        tpdo_objects = [STATUSWORD, VELOCITY_ACTUAL] + (
+            [MODES_OF_OPERATION_DISPLAY] if self._tpdo_has_mode else []
+        )
+        self._rpdo_entries = [pdo_entry(object_dictionary, index) for index in rpdo_objects]
+        self._tpdo_entries = [pdo_entry(object_dictionary, index) for index in tpdo_objects]
+        self._rpdo = struct.Struct(
+            "<" + "".join(struct_code(object_dictionary, index, who) for index in rpdo_objects)
+        )
+        self._tpdo = struct.Struct(
+            "<" + "".join(struct_code(object_dictionary, index, who) for index in tpdo_objects)
+        )
+        self._object_dictionary = object_dictionary
+
+    @property
+    def _rpdo_cob_id(self) -> int:
+        return 0x200 + 0x100 * (self.settings.rpdo_number - 1) + self.settings.node_id
+
+    @property
+    def _tpdo_cob_id(self) -> int:
+        return 0x180 + 0x100 * (self.settings.tpdo_number - 1) + self.settings.node_id
+
+    def _boot_and_configure(self) -> None:
+        """Reset communication, wait for boot-up, configure, start; blocks (never in a tick)."""
+        settings = self.settings
+        watch = self._watch
+        watch.bootup_seen.clear()
+        self.network.send_nmt(NMT_RESET_COMMUNICATION, settings.node_id)
+        if not watch.bootup_seen.wait(settings.boot_timeout_s):
+            raise DriveNotFoundError(
+                f"{self._who} on {self.network.description} sent no boot-up within "
+                f"{settings.boot_timeout_s:g} s of an NMT reset (not powered, wrong node id "
+                f"or bus?)"
+            )
+        self._configure()
+        deadline = time.monotonic() + max(settings.boot_timeout_s, 3 * settings.heartbeat_period_ms / 1000)
+        self.network.send_nmt(NMT_START, settings.node_id)
+        while watch.nmt_state != NMT_OPERATIONAL_STATE:
+            remaining = deadline - time.monotonic()
+            watch.heartbeat_seen.clear()
+            if remaining <= 0 or not watch.heartbeat_seen.wait(remaining):
+                if watch.nmt_state == NMT_OPERATIONAL_STATE:
+                    break
+                raise DriverError(
+                    f"{self._who}: no heartbeat in OPERATIONAL after NMT start "
+                    f"(last NMT state {watch.nmt_state})"
+                )
+
+    def _configure(self) -> None:
+        settings = self.settings
+        node = self._node
+        who = self._who
+        object_dictionary = self._object_dictionary
+        sdo_download(node, PRODUCER_HEARTBEAT, 0, struct.pack("<H", settings.heartbeat_period_ms), who)
+        controller = self.network.settings
+        if (
+            CONSUMER_HEARTBEAT in object_dictionary
+            and settings.controller_heartbeat_timeout_ms
+            and controller.controller_heartbeat_ms
+        ):
+            entry = controller.controller_node_id << 16 | settings.controller_heartbeat_timeout_ms
+            sdo_download(node, CONSUMER_HEARTBEAT, 1, struct.pack("<I", entry), who)
+        elif settings.controller_heartbeat_timeout_ms:
+            logger.info("%s: no consumer heartbeat (0x1016) set; the drive will not watch us", who)
+        if self._rpdo_has_mode:
+            sdo_download(node, MODES_OF_OPERATION, 0, struct.pack("<b", settings.mode_of_operation), who)
+        synchronous = 1
+        configure_pdo(
+            node,
+            0x1400 + settings.rpdo_number - 1,
+            0x1600 + settings.rpdo_number - 1,
+            self._rpdo_cob_id,
+            synchronous,
+            self._rpdo_entries,
+            who,
+        )
+        configure_pdo(
+            node,
+            0x1800 + settings.tpdo_number - 1,
+            0x1A00 + settings.tpdo_number - 1,
+            self._tpdo_cob_id,
+            synchronous,
+            self._tpdo_entries,
+            who,
+        )
+
+    def close(self) -> None:
+        """Zero the command, disable (bounded by ``close_timeout_s``), stop the drive's PDOs."""
+        if not self._opened:
+            return
+        self._opened = False
+        self._wanted = WantedState.DISABLED
+        self._command_rpm = 0.0
+        recovery = self._recovery_thread
+        if recovery is not None:
+            recovery.join(self.settings.close_timeout_s)
+        if self._online and self._rpdo is not None:
+            deadline = time.monotonic() + self.settings.close_timeout_s
+            disabled = False
+            while not disabled and time.monotonic() < deadline:
+                self._tpdo_received.clear()
+                self._send_rpdo(int(Controlword.DISABLE_VOLTAGE), 0)
+                self.network.send_sync()
+                if self._tpdo_received.wait(0.02) and self._latest_tpdo is not None:
+                    statusword = self._tpdo.unpack(self._latest_tpdo[0][: self._tpdo.size])[0]
+                    disabled = decode_statusword(statusword) in (
+                        Cia402State.SWITCH_ON_DISABLED,
+                        Cia402State.READY_TO_SWITCH_ON,
+                        Cia402State.FAULT,
+                        Cia402State.NOT_READY_TO_SWITCH_ON,
+                    )
+            if not disabled:
+                logger.warning("%s did not confirm DISABLED within %.2f s on close", self._who,
+                               self.settings.close_timeout_s)
+        self.network.send_nmt(NMT_PRE_OPERATIONAL, self.settings.node_id)
+        self._online = False
+        self._state = DriveState.OFFLINE
+        self._offline_reason = "closed"
+        logger.info("%s closed", self._who)
+
+    # -- receive thread -------------------------------------------------------------------------
+
+    def _on_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._latest_tpdo = (bytes(data), time.monotonic())
+        self._stats["tpdo_received"] += 1
+        self._tpdo_received.set()
+
+    # -- per tick -------------------------------------------------------------------------------
+
+    def read(self) -> None:
+        """Take in the latest TPDO, heartbeat age and EMCYs; no bus access."""
+        if not self._opened:
+            self._state = DriveState.OFFLINE
+            return
+        now = time.monotonic()
+        self._take_recovery_result(now)
+        self._take_emergencies()
+        watch = self._watch
+        if not self._online:
+            self._state = DriveState.OFFLINE
+            self._maybe_start_recovery(now)
+            return
+        last = watch.last_heartbeat
+        age = math.inf if last is None else now - last
+        if age > self.settings.heartbeat_timeout_s:
+            self._go_offline(now, f"no heartbeat for {age * 1000:.0f} ms")
+            return
+        if watch.bootups != self._bootups_seen:
+            self._go_offline(now, "it sent a boot-up (it restarted)")
+            return
+        latest = self._latest_tpdo
+        if latest is not None and latest[1] >= self._online_since:
+            values = self._tpdo.unpack(latest[0][: self._tpdo.size]) if len(latest[0]) >= self._tpdo.size else None
+            if values is None:
+                self._stats["short_tpdo"] += 1
+            else:
+                self._statusword = values[0]
+                self._actual_rpm = values[1] / self.settings.velocity_units_per_rpm
+                self._mode_display = values[2] if self._tpdo_has_mode else None
+                self._cia402_state = decode_statusword(self._statusword)
+        self._state = reduce_state(self._cia402_state, self._wanted)
+        if self._state is DriveState.FAULT:
+            if self._fault is None:
+                self._fault = self._fault_from_emergency(now)
+        elif self._fault is not None:
+            self._fault = None
+            self._last_emergency = None
+
+    def _fault_from_emergency(self, now: float) -> DriveFault:
+        emergency = self._last_emergency
+        if emergency is None:
+            return DriveFault(
+                code=0,
+                text=f"{self.name}: drive reports FAULT (statusword 0x{self._statusword or 0:04X}), no EMCY received",
+                time=now,
+                detail={"node_id": self.settings.node_id},
+            )
+        return DriveFault(
+            code=emergency.code,
+            text=f"{self.name}: EMCY 0x{emergency.code:04X} {emergency.text}",
+            time=emergency.time,
+            detail={
+                "node_id": self.settings.node_id,
+                "error_register": emergency.register,
+                "manufacturer_data": emergency.data.hex(),
+            },
+        )
+
+    def _take_emergencies(self) -> None:
+        emergencies = self._watch.emergencies
+        while emergencies:
+            emergency = emergencies.popleft()
+            self._stats["emcy_received"] += 1
+            self._emergency_history.append(emergency)
+            if emergency.code & 0xFF00 == 0:
+                continue  # "error reset / no error"
+            self._last_emergency = emergency
+            self._fault = None  # rebuilt from this EMCY if the drive is in FAULT
+            logger.warning("%s: EMCY 0x%04X %s (register 0x%02X)", self._who, emergency.code,
+                           emergency.text, emergency.register)
+
+    def write(self) -> None:
+        """Send this tick's RPDO: the controlword one step toward the wanted state, the velocity."""
+        if not self._opened or not self._online:
+            return
+        state = self._cia402_state
+        controlword = int(
+            next_controlword(state, self._wanted, self._reset_requested, self._last_controlword)
+        )
+        if self._reset_requested and (
+            controlword == Controlword.FAULT_RESET
+            or state not in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
+        ):
+            self._reset_requested = False
+        velocity = 0
+        if self._wanted is WantedState.ENABLED:
+            velocity = round(self._command_rpm * self.settings.velocity_units_per_rpm)
+        self._send_rpdo(controlword, velocity)
+
+    def _send_rpdo(self, controlword: int, velocity: int) -> None:
+        velocity = max(-0x8000_0000, min(0x7FFF_FFFF, velocity))
+        values: tuple[int, ...] = (controlword, velocity)
+        if self._rpdo_has_mode:
+            values += (self.settings.mode_of_operation,)
+        if self.network.send(self._rpdo_cob_id, self._rpdo.pack(*values)):
+            self._stats["rpdo_sent"] += 1
+            self._last_controlword = controlword
+        else:
+            self._stats["rpdo_send_failed"] += 1
+
+    # -- supervision ------------------------------------------------------------------------------
+
+    def _go_offline(self, now: float, reason: str) -> None:
+        self._online = False
+        self._offline_since = now
+        self._offline_reason = reason
+        self._state = DriveState.OFFLINE
+        self._wanted = WantedState.DISABLED
+        self._command_rpm = 0.0
+        self._cia402_state = None
+        self._reset_requested = False
+        self._stats["lost"] += 1
+        logger.warning("%s lost: %s; command zeroed, wanted state DISABLED", self._who, reason)
+        self._maybe_start_recovery(now)
+
+    def _maybe_start_recovery(self, now: float) -> None:
+        if self._recovery_thread is not None or now < self._next_recovery_at:
+            return
+        last = self._watch.last_heartbeat
+        if last is None or last <= self._offline_since:
+            return  # not heard from since it went away
+        self._recovery_result = None
+        self._recovery_thread = threading.Thread(
+            target=self._recover, name=f"canopen-recover-{self.settings.node_id}", daemon=True
+        )
+        self._recovery_thread.start()
+
+    def _recover(self) -> None:
+        try:
+            self._boot_and_configure()
+            self._recovery_result = True
+        except Exception as error:  # noqa: BLE001 - reported to the loop through read()
+            self._recovery_result = error
+
+    def _take_recovery_result(self, now: float) -> None:
+        thread = self._recovery_thread
+        if thread is None or thread.is_alive():
+            return
+        self._recovery_thread = None
+        result = self._recovery_result
+        if result is True:
+            self._online = True
+            self._online_since = now
+            self._bootups_seen = self._watch.bootups
+            self._last_controlword = int(Controlword.DISABLE_VOLTAGE)
+            self._offline_reason = None
+            self._stats["recovered"] += 1
+            logger.info("%s back online (DISABLED until enabled)", self._who)
+        else:
+            self._stats["recovery_failed"] += 1
+            self._next_recovery_at = now + self.settings.recovery_retry_s
+            logger.warning("%s recovery failed: %s", self._who, result)
+
+    # -- commands -------------------------------------------------------------------------------
+
+    def set_velocity(self, rpm: float) -> None:
+        """Set the velocity command in motor rpm (sent by the next ``write()``)."""
+        if not isinstance(rpm, (int, float)) or not math.isfinite(rpm):
+            raise ValueError(f"{self._who}: velocity command must be a finite number, got {rpm!r}")
+        self._command_rpm = float(rpm)
+
+    def enable(self) -> None:
+        """Ask for OPERATION ENABLED."""
+        self._wanted = WantedState.ENABLED
+
+    def disable(self) -> None:
+        """Ask for the power stage off (READY TO SWITCH ON)."""
+        self._wanted = WantedState.DISABLED
+
+    def quick_stop(self) -> None:
+        """Ask for QUICK STOP ACTIVE (the drive brakes on its quick stop ramp)."""
+        self._wanted = WantedState.QUICK_STOP
+
+    def reset_fault(self) -> None:
+        """Ask for a fault reset (a rising edge of controlword bit 7 on the next ``write()``)."""
+        self._reset_requested = True
+
+    # -- state -----------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    @property
+    def wanted_state(self) -> WantedState:
+        """What the host last asked for (DISABLED after the drive was lost)."""
+        return self._wanted
+
+    @property
+    def velocity_command(self) -> float:
+        """The velocity command in rpm that the next ``write()`` sends (0 unless enabled)."""
+        return self._command_rpm if self._wanted is WantedState.ENABLED else 0.0
+
+    @property
+    def actual_velocity(self) -> float:
+        return self._actual_rpm
+
+    @property
+    def fault(self) -> DriveFault | None:
+        return self._fault
+
+    @property
+    def cia402_state(self) -> Cia402State | None:
+        """The CiA 402 state from the last statusword (None when offline or not yet known)."""
+        return self._cia402_state
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters and link health: TPDO/RPDO counts, losses, recoveries, EMCYs, heartbeat age."""
+        watch = self._watch
+        last = watch.last_heartbeat if watch is not None else None
+        return {
+            "node_id": self.settings.node_id,
+            "state": self._state.value,
+            "cia402_state": self._cia402_state.value if self._cia402_state else None,
+            "statusword": self._statusword,
+            "controlword": self._last_controlword,
+            "nmt_state": watch.nmt_state if watch is not None else None,
+            "heartbeat_age_s": None if last is None else time.monotonic() - last,
+            "offline_reason": self._offline_reason,
+            "recovering": self._recovery_thread is not None,
+            "recent_emcy": [f"0x{e.code:04X} {e.text}" for e in self._emergency_history],
+            "bus": self.network.diagnostics(),
+            **{key: self._stats[key] for key in (
+                "tpdo_received", "rpdo_sent", "rpdo_send_failed", "emcy_received", "lost",
+                "recovered", "recovery_failed", "short_tpdo")},
+        }

@@ -1,0 +1,672 @@
+"""Simulated CANopen nodes: a CiA 402 velocity drive and a BMS, in-process or as a process.
+
+The library's ``LocalNode`` answers SDO and keeps the object dictionary; everything a real node
+does beyond that is done here: applying the PDO mappings a master writes, answering SYNC with
+TPDOs, taking RPDO data in, boot-up after an NMT reset (with the ~10 ms gap before the first
+heartbeat), the CiA 402 state machine with the standard's statusword values, a first-order
+velocity response with acceleration limits (computed from elapsed time at each SYNC), watching
+the controller's heartbeat (0x1016), and faults a test can inject.
+
+``python -m drivers.canopen.sim --interface udp_multicast --channel 239.74.163.2 --drive 5``
+runs nodes on any bus until SIGTERM/SIGINT (``main(argv)`` is the entry a CLI verb calls). It
+prints one line ``ready <nodes>`` on stdout once the nodes are on the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import struct
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import can
+import canopen
+
+from drivers.canopen.cia402 import (
+    REMOTE_BIT,
+    STATUSWORD_OF_STATE,
+    TARGET_REACHED_BIT,
+    VOLTAGE_ENABLED_BIT,
+    Cia402State,
+    transition,
+)
+from drivers.canopen.network import (
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+)
+from drivers.canopen.settings import BMS_EDS, DRIVE_EDS, packaged_eds
+
+logger = logging.getLogger("ladder.drivers.canopen.sim")
+
+BOOTUP_TO_HEARTBEAT_S = 0.01
+HEARTBEAT_ERROR = 0x8130  # EMCY "life guard error or heartbeat error"
+NMT_OPERATIONAL = 5
+
+
+def _mapping_entries(node: canopen.LocalNode, mapping_index: int) -> list[tuple[int, int, int]]:
+    count = node.get_data(mapping_index, 0)[0]
+    entries = []
+    for subindex in range(1, count + 1):
+        (entry,) = struct.unpack("<I", node.get_data(mapping_index, subindex))
+        entries.append((entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF))
+    return entries
+
+
+class _Pdo:
+    """One PDO as its communication and mapping objects currently say."""
+
+    def __init__(self, node: canopen.LocalNode, communication_index: int, mapping_index: int) -> None:
+        (cob_id,) = struct.unpack("<I", node.get_data(communication_index, 1))
+        self.valid = not cob_id & 0x8000_0000
+        self.cob_id = cob_id & 0x7FF
+        self.transmission_type = node.get_data(communication_index, 2)[0]
+        try:
+            (self.event_timer_ms,) = struct.unpack("<H", node.get_data(communication_index, 5))
+        except canopen.SdoAbortedError:
+            self.event_timer_ms = 0
+        self.entries = _mapping_entries(node, mapping_index)
+        self.sync_count = 0
+        self.next_event = 0.0
+
+
+class SimulatedNode:
+    """A ``LocalNode`` with NMT, heartbeat, PDO handling and silence injection done properly."""
+
+    kind = "node"
+
+    def __init__(self, node_id: int, eds_path: str) -> None:
+        self.node_id = node_id
+        self.node = canopen.LocalNode(node_id, eds_path)
+        self.network: canopen.Network | None = None
+        self.silent = False
+        self.heartbeat_suppressed = False
+        self._lock = threading.RLock()
+        self._tpdos: list[_Pdo] = []
+        self._rpdos: dict[int, _Pdo] = {}
+        self._pdo_dirty = True
+        self._pending_rpdo: list[tuple[_Pdo, bytes]] = []
+        self._subscribed: list[tuple[int, Any]] = []
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self._preop_timer: threading.Timer | None = None
+
+    # -- bus ---------------------------------------------------------------------------------
+
+    def attach(self, network: canopen.Network) -> None:
+        """Put the node on ``network`` (not yet booted: call :meth:`power_on`)."""
+        self.network = network
+        network.add_node(self.node)
+        # Take NMT and SDO over so that a silent node really is silent and resets send boot-up.
+        network.unsubscribe(0, self.node.nmt.on_command)
+        network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        self._subscribe(0, self._on_nmt)
+        self._subscribe(self.node.sdo.rx_cobid, self._on_sdo)
+        self._subscribe(0x80, self._on_sync)
+
+    def _subscribe(self, can_id: int, callback: Any) -> None:
+        def guarded(can_id: int, data: bytes, timestamp: float) -> None:
+            try:
+                callback(can_id, data, timestamp)
+            except Exception:  # noqa: BLE001 - an exception here would stop the notifier
+                logger.exception("simulated node %d: error on frame 0x%03X", self.node_id, can_id)
+
+        self.network.subscribe(can_id, guarded)
+        self._subscribed.append((can_id, guarded))
+
+    def detach(self) -> None:
+        """Stop producing and leave the network."""
+        self.node.nmt.stop_heartbeat()
+        if self._preop_timer is not None:
+            self._preop_timer.cancel()
+        for can_id, callback in self._subscribed:
+            try:
+                self.network.unsubscribe(can_id, callback)
+            except (KeyError, ValueError):
+                pass
+        self._subscribed.clear()
+
+    def send(self, can_id: int, data: bytes) -> None:
+        if self.silent or self.network is None:
+            return
+        try:
+            self.network.send_message(can_id, data)
+        except (can.CanError, OSError) as error:
+            logger.warning("simulated node %d: send failed: %s", self.node_id, error)
+
+    # -- NMT and heartbeat ---------------------------------------------------------------------
+
+    def power_on(self) -> None:
+        """Boot as after power-up: defaults everywhere, boot-up message, PRE-OPERATIONAL."""
+        self._reset(application=True)
+
+    def _reset(self, application: bool) -> None:
+        with self._lock:
+            self.node.nmt.stop_heartbeat()
+            for index in list(self.node.data_store):
+                if 0x1000 <= index < 0x2000 or application:
+                    del self.node.data_store[index]
+            self._pdo_dirty = True
+            self._pending_rpdo.clear()
+            if application:
+                self.reset_application()
+            if self.silent:
+                return
+            self.node.nmt.send_command(NMT_RESET_NODE)  # state INITIALISING, sends the boot-up
+        if self._preop_timer is not None:
+            self._preop_timer.cancel()
+        self._preop_timer = threading.Timer(BOOTUP_TO_HEARTBEAT_S, self._enter_pre_operational)
+        self._preop_timer.daemon = True
+        self._preop_timer.start()
+
+    def _enter_pre_operational(self) -> None:
+        with self._lock:
+            if self.silent:
+                return
+            self.node.nmt.send_command(NMT_PRE_OPERATIONAL)  # starts heartbeat from 0x1017
+            if self.heartbeat_suppressed:
+                self.node.nmt.stop_heartbeat()
+
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if self.silent or len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        command = data[0]
+        if command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self._reset(application=command == NMT_RESET_NODE)
+        elif command in (NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL):
+            with self._lock:
+                self.node.nmt.on_command(can_id, data, timestamp)
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state
+
+    def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if not self.silent:
+            self.node.sdo.on_request(can_id, data, timestamp)
+
+    def stop_heartbeat(self) -> None:
+        """Fault injection: stop producing heartbeats (all else keeps working)."""
+        self.heartbeat_suppressed = True
+        self.node.nmt.stop_heartbeat()
+
+    def resume_heartbeat(self) -> None:
+        """Undo :meth:`stop_heartbeat`."""
+        self.heartbeat_suppressed = False
+        (period,) = struct.unpack("<H", self.node.get_data(0x1017, 0))
+        self.node.nmt.start_heartbeat(period)
+
+    def go_silent(self) -> None:
+        """Fault injection: answer nothing and send nothing (a node whose power went)."""
+        self.silent = True
+        self.node.nmt.stop_heartbeat()
+
+    def resume(self, reboot: bool = True) -> None:
+        """End :meth:`go_silent`; ``reboot`` boots afresh as a node whose power came back."""
+        self.silent = False
+        if reboot:
+            self.power_on()
+        elif not self.heartbeat_suppressed:
+            self.resume_heartbeat()
+
+    # -- object dictionary -----------------------------------------------------------------------
+
+    def _on_read(self, index: int, subindex: int, od: Any) -> Any:
+        return self.read_object(index, subindex)
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        if 0x1400 <= index <= 0x1BFF:
+            self._pdo_dirty = True
+        if index == 0x1017 and self.heartbeat_suppressed:
+            self.node.nmt.stop_heartbeat()  # nmt.on_write, called before us, restarted it
+        self.write_object(index, subindex, od.decode_raw(data))
+
+    def read_object(self, index: int, subindex: int) -> Any:
+        """A live value for ``index``, or None to use the stored one (subclasses override)."""
+        return None
+
+    def write_object(self, index: int, subindex: int, value: Any) -> None:
+        """React to a write of ``index`` (subclasses override)."""
+
+    def reset_application(self) -> None:
+        """Back to power-on values (subclasses override)."""
+
+    # -- PDO -------------------------------------------------------------------------------------
+
+    def _refresh_pdos(self) -> None:
+        if not self._pdo_dirty:
+            return
+        self._pdo_dirty = False
+        od = self.node.object_dictionary
+        tpdos = []
+        rpdos = {}
+        for number in range(512):
+            if 0x1800 + number in od and 0x1A00 + number in od:
+                tpdos.append(_Pdo(self.node, 0x1800 + number, 0x1A00 + number))
+            if 0x1400 + number in od and 0x1600 + number in od:
+                pdo = _Pdo(self.node, 0x1400 + number, 0x1600 + number)
+                if pdo.valid:
+                    rpdos[pdo.cob_id] = pdo
+        for cob_id in set(self._rpdos) - set(rpdos):
+            self.network.unsubscribe(cob_id, self._on_rpdo)
+        for cob_id in set(rpdos) - set(self._rpdos):
+            self.network.subscribe(cob_id, self._on_rpdo)
+        self._tpdos = tpdos
+        self._rpdos = rpdos
+
+    def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        try:
+            if self.silent or self.node.nmt.state != "OPERATIONAL":
+                return
+            with self._lock:
+                pdo = self._rpdos.get(can_id)
+                if pdo is None:
+                    return
+                if pdo.transmission_type <= 240:
+                    self._pending_rpdo.append((pdo, bytes(data)))
+                else:
+                    self._apply_rpdo(pdo, bytes(data))
+        except Exception:  # noqa: BLE001 - an exception here would stop the notifier
+            logger.exception("simulated node %d: RPDO 0x%03X", self.node_id, can_id)
+
+    def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
+        offset = 0
+        for index, subindex, bits in pdo.entries:
+            length = bits // 8
+            self.node.set_data(index, subindex, data[offset : offset + length])
+            offset += length
+
+    def _tpdo_data(self, pdo: _Pdo) -> bytes:
+        return b"".join(self.node.get_data(index, subindex) for index, subindex, _ in pdo.entries)
+
+    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if self.silent:
+            return
+        with self._lock:
+            self._refresh_pdos()
+            pending, self._pending_rpdo = self._pending_rpdo, []
+            for pdo, rpdo_data in pending:
+                self._apply_rpdo(pdo, rpdo_data)
+            self.on_sync(time.monotonic())
+            if self.node.nmt.state != "OPERATIONAL":
+                return
+            for pdo in self._tpdos:
+                if not pdo.valid or not 1 <= pdo.transmission_type <= 240:
+                    continue
+                pdo.sync_count += 1
+                if pdo.sync_count >= pdo.transmission_type:
+                    pdo.sync_count = 0
+                    self.send(pdo.cob_id, self._tpdo_data(pdo))
+
+    def on_sync(self, now: float) -> None:
+        """Advance the model to ``now`` at a SYNC (subclasses override)."""
+
+    def housekeeping(self, now: float) -> None:
+        """Timed work (event-driven TPDOs); called about every 10 ms by the simulation."""
+        if self.silent or self.node.nmt.state != "OPERATIONAL":
+            return
+        with self._lock:
+            self._refresh_pdos()
+            for pdo in self._tpdos:
+                if pdo.valid and pdo.transmission_type >= 254 and pdo.event_timer_ms:
+                    if now >= pdo.next_event:
+                        pdo.next_event = max(pdo.next_event + pdo.event_timer_ms / 1000, now)
+                        self.on_sync(now)
+                        self.send(pdo.cob_id, self._tpdo_data(pdo))
+
+
+class SimulatedCia402Drive(SimulatedNode):
+    """A CiA 402 velocity drive: state machine, first-order velocity with acceleration limits."""
+
+    kind = "drive"
+
+    def __init__(
+        self,
+        node_id: int,
+        eds_path: str | None = None,
+        time_constant_s: float = 0.05,
+        target_window: int = 20,
+    ) -> None:
+        self.time_constant_s = time_constant_s
+        self.target_window = target_window
+        self.follow_offset = 0.0
+        self.following = True
+        self.fault_code: int | None = None
+        self._controller_node_id: int | None = None
+        self._controller_timeout_s = 0.0
+        self._controller_last_heartbeat: float | None = None
+        self.reset_application()
+        super().__init__(node_id, eds_path or packaged_eds(DRIVE_EDS))
+
+    def reset_application(self) -> None:
+        self.cia402_state = Cia402State.SWITCH_ON_DISABLED
+        self.controlword = 0
+        self.target_velocity = 0
+        self.velocity = 0.0
+        self.position = 0.0
+        self.mode = 3
+        self.fault_code = None
+        self._last_update: float | None = None
+
+    # -- fault injection -------------------------------------------------------------------------
+
+    def inject_fault(self, code: int = 0x2310, register: int = 0x03, data: bytes = b"") -> None:
+        """Go to FAULT (via FAULT REACTION) and send an EMCY with ``code`` (default overcurrent)."""
+        with self._lock:
+            self._advance(time.monotonic())
+            self.fault_code = code
+            self.cia402_state = Cia402State.FAULT
+            self.node.data_store.setdefault(0x1001, {})[0] = bytes([register])
+        self.send(0x80 + self.node_id, struct.pack("<HB5s", code, register, data[:5]))
+
+    def follow_with_offset(self, offset: float) -> None:
+        """Fault injection: settle at target + ``offset`` (native units)."""
+        self.following = True
+        self.follow_offset = offset
+
+    def stop_following(self) -> None:
+        """Fault injection: keep the present velocity whatever the target (a stuck axle)."""
+        self.following = False
+
+    def follow(self) -> None:
+        """Back to following the target exactly."""
+        self.following = True
+        self.follow_offset = 0.0
+
+    # -- objects ---------------------------------------------------------------------------------
+
+    @property
+    def statusword(self) -> int:
+        word = STATUSWORD_OF_STATE[self.cia402_state] | REMOTE_BIT
+        if self.cia402_state not in (Cia402State.SWITCH_ON_DISABLED, Cia402State.NOT_READY_TO_SWITCH_ON, Cia402State.FAULT):
+            word |= VOLTAGE_ENABLED_BIT
+        if abs(self.velocity - self._effective_target()) <= self.target_window:
+            word |= TARGET_REACHED_BIT
+        return word
+
+    def read_object(self, index: int, subindex: int) -> Any:
+        if index == 0x6041:
+            return self.statusword
+        if index == 0x606C:
+            return int(round(self.velocity))
+        if index == 0x6061:
+            return self.mode
+        if index == 0x6064:
+            return (int(self.position) + 2**31) % 2**32 - 2**31
+        if index == 0x603F:
+            return self.fault_code or 0
+        if index == 0x6040:
+            return self.controlword
+        if index == 0x60FF:
+            return self.target_velocity
+        return None
+
+    def write_object(self, index: int, subindex: int, value: Any) -> None:
+        if index == 0x6040:
+            with self._lock:
+                self._advance(time.monotonic())
+                previous = self.controlword
+                self.controlword = value
+                new_state = transition(self.cia402_state, value, previous)
+                if self.cia402_state is Cia402State.FAULT and new_state is not Cia402State.FAULT:
+                    self.fault_code = None
+                    self.node.data_store.setdefault(0x1001, {})[0] = b"\x00"
+                    self.send(0x80 + self.node_id, struct.pack("<HB5s", 0, 0, b""))
+                self.cia402_state = new_state
+        elif index == 0x60FF:
+            self.target_velocity = value
+        elif index == 0x6060:
+            self.mode = value
+        elif index == 0x1016 and subindex == 1:
+            node = (value >> 16) & 0x7F
+            if self._controller_node_id is not None and self.network is not None:
+                try:
+                    self.network.unsubscribe(0x700 + self._controller_node_id, self._on_controller_heartbeat)
+                except (KeyError, ValueError):
+                    pass
+            self._controller_timeout_s = (value & 0xFFFF) / 1000.0
+            self._controller_node_id = node if self._controller_timeout_s else None
+            self._controller_last_heartbeat = None
+            if self._controller_node_id is not None:
+                self.network.subscribe(0x700 + node, self._on_controller_heartbeat)
+
+    def _on_controller_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._controller_last_heartbeat = time.monotonic()
+
+    # -- model -----------------------------------------------------------------------------------
+
+    def _object_value(self, index: int, fallback: int) -> int:
+        try:
+            raw = self.node.data_store[index][0]
+            return self.node.object_dictionary[index].decode_raw(raw)
+        except KeyError:
+            default = self.node.object_dictionary[index].default if index in self.node.object_dictionary else None
+            return fallback if default is None else default
+
+    def _effective_target(self) -> float:
+        if self.cia402_state is Cia402State.OPERATION_ENABLED:
+            return self.target_velocity + self.follow_offset
+        return 0.0
+
+    def _advance(self, now: float) -> None:
+        last, self._last_update = self._last_update, now
+        if last is None:
+            return
+        elapsed = min(now - last, 0.5)
+        if elapsed <= 0 or not self.following:
+            return
+        target = self._effective_target()
+        if self.cia402_state is Cia402State.QUICK_STOP_ACTIVE:
+            limit = self._object_value(0x6085, 20000)
+        elif abs(target) > abs(self.velocity) and target * self.velocity >= 0:
+            limit = self._object_value(0x6083, 6000)
+        else:
+            limit = self._object_value(0x6084, 6000)
+        if self.cia402_state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE):
+            rate = (target - self.velocity) / self.time_constant_s
+        else:
+            rate = -self.velocity / self.time_constant_s  # power stage off: coasts down
+        rate = max(-limit, min(limit, rate))
+        step = rate * elapsed
+        if abs(step) >= abs(target - self.velocity):
+            self.velocity = target
+        else:
+            self.velocity += step
+        self.position += self.velocity * elapsed / 60.0
+
+    def on_sync(self, now: float) -> None:
+        self._advance(now)
+
+    def housekeeping(self, now: float) -> None:
+        super().housekeeping(now)
+        last = self._controller_last_heartbeat
+        if (
+            last is not None
+            and self._controller_timeout_s
+            and now - last > self._controller_timeout_s
+            and self.cia402_state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE)
+            and not self.silent
+        ):
+            logger.warning("simulated drive %d: controller heartbeat lost; faulting", self.node_id)
+            self._controller_last_heartbeat = None
+            self.inject_fault(HEARTBEAT_ERROR, register=0x11)
+
+
+class SimulatedBms(SimulatedNode):
+    """A battery pack's BMS: state of charge, voltage, current, temperature on an event TPDO.
+
+    Discharge model: coulomb counting from the load current, open-circuit voltage linear in the
+    state of charge between ``empty_cell_v`` and ``full_cell_v`` minus the drop over the internal
+    resistance, and a first-order temperature rise from I²R heating.
+    """
+
+    kind = "bms"
+
+    def __init__(
+        self,
+        node_id: int,
+        eds_path: str | None = None,
+        cells: int = 14,
+        capacity_ah: float = 20.0,
+        state_of_charge: float = 90.0,
+        load_current_a: float = 5.0,
+        internal_resistance_ohm: float = 0.05,
+        ambient_c: float = 25.0,
+        time_scale: float = 1.0,
+    ) -> None:
+        self.cells = cells
+        self.capacity_ah = capacity_ah
+        self.initial_state_of_charge = state_of_charge
+        self.load_current_a = load_current_a
+        self.internal_resistance_ohm = internal_resistance_ohm
+        self.ambient_c = ambient_c
+        self.time_scale = time_scale  # >1 makes the pack discharge faster than real time
+        self.empty_cell_v = 3.0
+        self.full_cell_v = 4.15
+        self.reset_application()
+        super().__init__(node_id, eds_path or packaged_eds(BMS_EDS))
+
+    def reset_application(self) -> None:
+        self.state_of_charge = self.initial_state_of_charge
+        self.temperature_c = self.ambient_c
+        self._last_update: float | None = None
+
+    @property
+    def voltage(self) -> float:
+        fraction = self.state_of_charge / 100.0
+        open_circuit = self.cells * (self.empty_cell_v + (self.full_cell_v - self.empty_cell_v) * fraction)
+        return open_circuit - self.load_current_a * self.internal_resistance_ohm
+
+    def on_sync(self, now: float) -> None:
+        last, self._last_update = self._last_update, now
+        if last is None:
+            return
+        elapsed = (now - last) * self.time_scale
+        used_ah = self.load_current_a * elapsed / 3600.0
+        self.state_of_charge = max(0.0, min(100.0, self.state_of_charge - 100.0 * used_ah / self.capacity_ah))
+        heating_c = self.load_current_a**2 * self.internal_resistance_ohm * 0.5  # steady rise
+        self.temperature_c += (self.ambient_c + heating_c - self.temperature_c) * min(1.0, elapsed / 600.0)
+
+    def read_object(self, index: int, subindex: int) -> Any:
+        if index == 0x2000:
+            return int(round(self.state_of_charge * 10))
+        if index == 0x2001:
+            return int(round(self.voltage * 100))
+        if index == 0x2002:
+            return max(-32768, min(32767, int(round(self.load_current_a * 100))))
+        if index == 0x2003:
+            return int(round(self.temperature_c * 10))
+        return None
+
+
+class Simulation:
+    """Simulated nodes on one bus, with the housekeeping thread that times them."""
+
+    def __init__(self, bus: can.BusABC | None = None, **bus_arguments: Any) -> None:
+        """Give an open ``bus`` or the arguments of ``can.Bus`` (interface=..., channel=...)."""
+        self.network = canopen.Network(bus)
+        self._bus_arguments = bus_arguments
+        self.nodes: list[SimulatedNode] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> Simulation:
+        """Connect and start housekeeping (nodes added later are powered on when added)."""
+        self.network.connect(**self._bus_arguments)
+        self._thread = threading.Thread(target=self._run, name="canopen-sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def add(self, node: SimulatedNode, power_on: bool = True) -> SimulatedNode:
+        """Put ``node`` on the bus; ``power_on=False`` leaves it unbooted (never answers)."""
+        node.attach(self.network)
+        self.nodes.append(node)
+        if power_on:
+            node.power_on()
+        else:
+            node.go_silent()
+        return node
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            now = time.monotonic()
+            for node in list(self.nodes):
+                try:
+                    node.housekeeping(now)
+                except Exception:  # noqa: BLE001 - keep the other nodes running
+                    logger.exception("simulated node %d housekeeping", node.node_id)
+
+    def stop(self) -> None:
+        """Stop every node and release the bus; idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+            self._thread = None
+        for node in self.nodes:
+            node.detach()
+        self.nodes.clear()
+        if self.network.bus is not None:
+            self.network.disconnect()
+
+    def __enter__(self) -> Simulation:
+        return self.start()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+
+def _node_id(text: str) -> int:
+    value = int(text, 0)
+    if not 1 <= value <= 127:
+        raise argparse.ArgumentTypeError(f"node id must be 1..127, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run simulated nodes on a bus until SIGTERM / SIGINT; prints ``ready ...`` when up."""
+    parser = argparse.ArgumentParser(prog="python -m drivers.canopen.sim", description=__doc__.splitlines()[0])
+    parser.add_argument("--interface", default="virtual", help="python-can interface (default virtual)")
+    parser.add_argument("--channel", default="ladder", help="python-can channel")
+    parser.add_argument("--bitrate", type=int, default=500_000)
+    parser.add_argument("--drive", type=_node_id, action="append", default=[], metavar="NODE_ID",
+                        help="a simulated CiA 402 drive at this node id (repeatable)")
+    parser.add_argument("--bms", type=_node_id, action="append", default=[], metavar="NODE_ID",
+                        help="a simulated BMS at this node id (repeatable)")
+    parser.add_argument("--eds", default=None, help="EDS of the drives (default: the packaged one)")
+    parser.add_argument("--log-level", default="WARNING")
+    arguments = parser.parse_args(argv)
+    if not arguments.drive and not arguments.bms:
+        parser.error("give at least one --drive or --bms")
+    logging.basicConfig(level=arguments.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    stop = threading.Event()
+    for signal_number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signal_number, lambda *_: stop.set())
+    try:
+        simulation = Simulation(interface=arguments.interface, channel=arguments.channel,
+                                bitrate=arguments.bitrate).start()
+    except (can.CanError, OSError, ValueError, ImportError) as error:
+        print(f"error: bus {arguments.interface}:{arguments.channel}: {error}", file=sys.stderr)
+        return 2
+    try:
+        for node_id in arguments.drive:
+            simulation.add(SimulatedCia402Drive(node_id, arguments.eds))
+        for node_id in arguments.bms:
+            simulation.add(SimulatedBms(node_id))
+        names = " ".join([f"drive:{n}" for n in arguments.drive] + [f"bms:{n}" for n in arguments.bms])
+        print(f"ready {names}", flush=True)
+        stop.wait()
+    finally:
+        simulation.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Fixtures for the CANopen driver tests: a simulated bus, the controller's network, a tick loop."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import pytest
+
+from drivers.canopen.drive import Cia402Drive
+from drivers.canopen.network import CanOpenNetwork
+from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
+from drivers.canopen.sim import Simulation
+
+THIRD_PARTY_EDS = str(Path(__file__).parent / "data" / "acme_vd200.eds")
+TICK_S = 0.02
+
+
+@pytest.fixture
+def channel() -> str:
+    """A virtual CAN channel no other test uses."""
+    return f"canopen-test-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def simulation(channel: str) -> Iterator[Simulation]:
+    simulation = Simulation(interface="virtual", channel=channel).start()
+    yield simulation
+    simulation.stop()
+
+
+@pytest.fixture
+def network(channel: str) -> Iterator[CanOpenNetwork]:
+    network = CanOpenNetwork(CanOpenNetworkSettings(interface="virtual", channel=channel))
+    network.open()
+    yield network
+    network.close()
+
+
+@pytest.fixture
+def open_drive(network: CanOpenNetwork) -> Iterator[Callable[..., Cia402Drive]]:
+    """Open a drive on the test network with settings given as keywords; closed afterwards."""
+    drives: list[Cia402Drive] = []
+
+    def make(**settings: object) -> Cia402Drive:
+        drive = Cia402Drive(network, Cia402DriveSettings(**settings))
+        drive.open()
+        drives.append(drive)
+        return drive
+
+    yield make
+    for drive in drives:
+        drive.close()
+
+
+class TickLoop:
+    """A plain 50 Hz deadline loop, as a cart's control loop would call the drivers."""
+
+    def __init__(self, network: CanOpenNetwork, drives: Sequence[Cia402Drive]) -> None:
+        self.network = network
+        self.drives = list(drives)
+        self.ticks = 0
+        self._next = time.monotonic()
+
+    def tick(self, decide: Callable[[], None] | None = None) -> None:
+        for drive in self.drives:
+            drive.read()
+        if decide is not None:
+            decide()
+        for drive in self.drives:
+            drive.write()
+        self.network.send_sync()
+        self.ticks += 1
+        self._next += TICK_S
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)  # the loop's own period, not synchronisation
+        else:
+            self._next = time.monotonic()
+
+    def run_until(self, condition: Callable[[], bool], max_ticks: int,
+                  decide: Callable[[], None] | None = None) -> int:
+        """Tick until ``condition()`` holds after a read; the number of ticks it took."""
+        for count in range(1, max_ticks + 1):
+            self.tick(decide)
+            for drive in self.drives:
+                drive.read()
+            if condition():
+                return count
+        raise AssertionError(f"condition not met within {max_ticks} ticks")
