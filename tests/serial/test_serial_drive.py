@@ -1,0 +1,105 @@
+"""The serial drive against the simulated controller on a pty pair."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers.base import DriveNotFoundError, DriveState
+from drivers.config import ConfigError
+from drivers.serial.drive import SerialDrive, SerialDriveSettings
+from drivers.serial.protocol import ProtocolError
+from drivers.serial.sim import SimulatedSerialDrive
+
+TICK_BUDGET_S = 0.005
+
+
+def at_speed(drive: SerialDrive, rpm: float) -> bool:
+    return drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0
+
+
+def test_command_and_feedback_round_trip(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(900.0)
+    durations = loop.until(serial_drive, lambda: at_speed(serial_drive, 900.0), 5.0)
+    assert at_speed(serial_drive, 900.0)
+    assert serial_sim.command_turns_s[0] == pytest.approx(15.0)
+    assert serial_drive.position_turns > 0
+    assert max(durations) < TICK_BUDGET_S
+    assert serial_drive.diagnostics()["errors"] == 0
+    serial_drive.disable()
+    loop.until(serial_drive, lambda: serial_drive.state is DriveState.DISABLED and abs(serial_drive.actual_velocity) < 1, 5.0)
+    assert serial_drive.state is DriveState.DISABLED
+
+
+def test_garbage_answers_are_counted_and_survived(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(300.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
+    serial_sim.garbage = True
+    durations = loop.until(serial_drive, lambda: serial_drive.diagnostics()["protocol_errors"] >= 5, 3.0)
+    assert isinstance(serial_drive.last_error, ProtocolError)
+    serial_sim.garbage = False
+    serial_drive.set_velocity(600.0)
+    durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 600.0), 5.0)
+    assert at_speed(serial_drive, 600.0)
+    assert max(durations) < TICK_BUDGET_S
+
+
+def test_silent_controller_goes_offline_and_comes_back(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(300.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
+    serial_sim.silent = True
+    durations = loop.until(serial_drive, lambda: serial_drive.state is DriveState.OFFLINE, 3.0)
+    assert serial_drive.state is DriveState.OFFLINE and serial_drive.actual_velocity == 0.0
+    serial_sim.silent = False
+    durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
+    assert at_speed(serial_drive, 300.0)
+    assert max(durations) < TICK_BUDGET_S
+
+
+@pytest.mark.timeout(60)
+def test_vanished_port_is_reopened_in_the_background(loop, serial_pair, serial_sim: SimulatedSerialDrive, serial_drive: SerialDrive) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(450.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 5.0)
+    serial_sim.stop()
+    serial_pair.stop()  # both pty ends vanish
+    durations = loop.until(serial_drive, lambda: serial_drive.state is DriveState.OFFLINE, 3.0)
+    durations += loop.until(serial_drive, lambda: serial_drive.diagnostics()["link_errors"] >= 2, 3.0)
+    assert serial_drive.state is DriveState.OFFLINE
+    assert "odrive" in serial_drive.diagnostics()["last_error"]
+
+    serial_pair.start()
+    with SimulatedSerialDrive(serial_pair.device_end):
+        durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 10.0)
+        assert at_speed(serial_drive, 450.0)
+        assert serial_drive.diagnostics()["reopens"] >= 1
+        assert max(durations) < TICK_BUDGET_S
+
+
+def test_axis_error_is_a_fault_cleared_by_reset(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(300.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
+    serial_sim.inject_error(0x40)
+    loop.until(serial_drive, lambda: serial_drive.state is DriveState.FAULT, 3.0)
+    assert serial_drive.fault is not None and serial_drive.fault.code == 0x40
+    serial_drive.reset_fault()
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
+    assert at_speed(serial_drive, 300.0) and serial_drive.fault is None
+
+
+def test_open_on_a_missing_port_names_it(tmp_path) -> None:
+    missing = str(tmp_path / "no-such-tty")
+    drive = SerialDrive(SerialDriveSettings.from_mapping({"name": "left", "port": missing}))
+    with pytest.raises(DriveNotFoundError, match="left.*no-such-tty"):
+        drive.open()
+    drive.close()
+
+
+def test_bad_settings_name_the_field() -> None:
+    with pytest.raises(ConfigError, match="motor"):
+        SerialDriveSettings.from_mapping({"port": "/dev/x", "motor": 3}, "cart.toml [drives.right]")
+    with pytest.raises(ConfigError, match="port: required"):
+        SerialDriveSettings.from_mapping({}, "cart.toml [drives.right]")
