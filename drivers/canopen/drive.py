@@ -12,7 +12,8 @@ whose controlword moves the CiA 402 machine one step toward the wanted state; th
 
 Supervision: no heartbeat for ``heartbeat_timeout`` (1.5 periods by default, so a lost drive is
 seen within two) or an unexpected boot-up makes the drive OFFLINE, zeroes its velocity command and
-sets the wanted state to DISABLED. When it is heard again, a background thread resets its
+sets the wanted state to DISABLED; while OFFLINE ``write()`` sends DISABLE VOLTAGE with velocity
+zero. When it is heard again, a background thread resets its
 communication, configures and starts it again; it comes back DISABLED and is enabled again only
 when the host asks. An EMCY becomes the :class:`~drivers.base.DriveFault` (code and text) shown
 while the drive is in FAULT. Send errors are swallowed and counted (see the network module): they
@@ -388,8 +389,15 @@ class Cia402Drive(Drive):
                            emergency.text, emergency.register)
 
     def write(self) -> None:
-        """Send this tick's RPDO: the controlword one step toward the wanted state, the velocity."""
-        if not self._opened or not self._online:
+        """Send this tick's RPDO: the controlword one step toward the wanted state, the velocity.
+
+        While the drive is OFFLINE the RPDO carries DISABLE VOLTAGE and velocity zero, so a drive
+        that only lost its heartbeat (and still listens) is stopped too.
+        """
+        if not self._opened:
+            return
+        if not self._online:
+            self._send_rpdo(int(Controlword.DISABLE_VOLTAGE), 0)
             return
         state = self._cia402_state
         controlword = int(

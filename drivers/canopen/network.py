@@ -34,6 +34,7 @@ import can
 import canopen
 
 from drivers.base import DriverError
+from drivers.canbus import open_can_bus
 from drivers.canopen.settings import CanOpenNetworkSettings
 
 logger = logging.getLogger("ladder.drivers.canopen")
@@ -125,25 +126,18 @@ class CanOpenNetwork:
 
     @property
     def description(self) -> str:
-        return f"{self.settings.interface}:{self.settings.channel}"
+        return f"{self.settings.bus.interface}:{self.settings.bus.channel}"
 
     def open(self) -> None:
-        """Open the bus and start the controller heartbeat; idempotent."""
+        """Open the bus and start the controller heartbeat; idempotent.
+
+        Raises :class:`drivers.canbus.CanBusError` naming the bus when it cannot be opened.
+        """
         if self.network is not None:
             return
         bus = self._given_bus
         if bus is None:
-            try:
-                bus = can.Bus(
-                    interface=self.settings.interface,
-                    channel=self.settings.channel,
-                    bitrate=self.settings.bitrate,
-                    **self.settings.bus_options,
-                )
-            except (can.CanError, OSError, ValueError, ImportError) as error:
-                raise DriverError(
-                    f"CAN bus {self.description} could not be opened: {error}"
-                ) from error
+            bus = open_can_bus(self.settings.bus)  # CanBusError (a DriverError) says why not
         network = canopen.Network(bus)
         network.connect()
         self.network = network

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any
+from drivers.canbus import CanBusSettings
 
 
 def packaged_eds(name: str) -> str:
@@ -40,10 +40,7 @@ def _check_positive(key: str, value: float) -> None:
 class CanOpenNetworkSettings:
     """One CAN network: the bus to open and what the controller itself produces on it."""
 
-    interface: str = "virtual"
-    channel: str = "ladder"
-    bitrate: int = 500_000
-    bus_options: dict[str, Any] = field(default_factory=dict)
+    bus: CanBusSettings = field(default_factory=CanBusSettings)
     controller_node_id: int = 127  # the heartbeat the drives consume (0x1016) comes from this id
     controller_heartbeat_ms: int = 100  # 0: the controller sends no heartbeat
 

@@ -28,6 +28,8 @@ from typing import Any
 import can
 import canopen
 
+from drivers.base import DriverError
+from drivers.canbus import CanBusSettings, open_can_bus
 from drivers.canopen.cia402 import (
     REMOTE_BIT,
     STATUSWORD_OF_STATE,
@@ -161,19 +163,21 @@ class SimulatedNode:
             if self.silent:
                 return
             self.node.nmt.send_command(NMT_RESET_NODE)  # state INITIALISING, sends the boot-up
+            # Straight on to PRE-OPERATIONAL; the first heartbeat follows a little later, as a
+            # heartbeat right behind the boot-up makes masters miss the boot-up.
+            self.node.nmt.on_command(0, bytes([NMT_PRE_OPERATIONAL, self.node_id]), 0.0)
         if self._preop_timer is not None:
             self._preop_timer.cancel()
-        self._preop_timer = threading.Timer(BOOTUP_TO_HEARTBEAT_S, self._enter_pre_operational)
+        self._preop_timer = threading.Timer(BOOTUP_TO_HEARTBEAT_S, self._start_heartbeat_after_bootup)
         self._preop_timer.daemon = True
         self._preop_timer.start()
 
-    def _enter_pre_operational(self) -> None:
+    def _start_heartbeat_after_bootup(self) -> None:
         with self._lock:
-            if self.silent:
+            if self.silent or self.heartbeat_suppressed:
                 return
-            self.node.nmt.send_command(NMT_PRE_OPERATIONAL)  # starts heartbeat from 0x1017
-            if self.heartbeat_suppressed:
-                self.node.nmt.stop_heartbeat()
+            (period,) = struct.unpack("<H", self.node.get_data(0x1017, 0))
+            self.node.nmt.start_heartbeat(period)
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
         if self.silent or len(data) < 2 or data[1] not in (0, self.node_id):
@@ -635,7 +639,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m drivers.canopen.sim", description=__doc__.splitlines()[0])
     parser.add_argument("--interface", default="virtual", help="python-can interface (default virtual)")
     parser.add_argument("--channel", default="ladder", help="python-can channel")
-    parser.add_argument("--bitrate", type=int, default=500_000)
+    parser.add_argument("--bitrate", type=int, default=None)
+    parser.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a further keyword argument of the interface, e.g. port=43113")
     parser.add_argument("--drive", type=_node_id, action="append", default=[], metavar="NODE_ID",
                         help="a simulated CiA 402 drive at this node id (repeatable)")
     parser.add_argument("--bms", type=_node_id, action="append", default=[], metavar="NODE_ID",
@@ -649,11 +655,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     for signal_number in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signal_number, lambda *_: stop.set())
+    options: dict[str, Any] = {}
+    for option in arguments.bus_option:
+        key, separator, value = option.partition("=")
+        if not separator:
+            parser.error(f"--bus-option {option!r}: expected KEY=VALUE")
+        options[key] = int(value) if value.isdigit() else value
+    settings = CanBusSettings(interface=arguments.interface, channel=arguments.channel,
+                              bitrate=arguments.bitrate, options=options)
     try:
-        simulation = Simulation(interface=arguments.interface, channel=arguments.channel,
-                                bitrate=arguments.bitrate).start()
-    except (can.CanError, OSError, ValueError, ImportError) as error:
-        print(f"error: bus {arguments.interface}:{arguments.channel}: {error}", file=sys.stderr)
+        simulation = Simulation(open_can_bus(settings)).start()
+    except DriverError as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     try:
         for node_id in arguments.drive:

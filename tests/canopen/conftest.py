@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.canbus import CanBusSettings
 from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.network import CanOpenNetwork
 from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
@@ -33,7 +34,9 @@ def simulation(channel: str) -> Iterator[Simulation]:
 
 @pytest.fixture
 def network(channel: str) -> Iterator[CanOpenNetwork]:
-    network = CanOpenNetwork(CanOpenNetworkSettings(interface="virtual", channel=channel))
+    network = CanOpenNetwork(
+        CanOpenNetworkSettings(bus=CanBusSettings(interface="virtual", channel=channel))
+    )
     network.open()
     yield network
     network.close()
