@@ -12,12 +12,12 @@ kernel, the channel, the link being up, the interface's driver) and how to fix i
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import fcntl
 import logging
 import socket
 import struct
-import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -68,8 +68,8 @@ class CanBusSettings:
     options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        # A read-only view keeps the frozen settings truly unchangeable.
-        object.__setattr__(self, "options", types.MappingProxyType(dict(self.options)))
+        # An own copy, so that changing the caller's mapping later changes nothing here.
+        object.__setattr__(self, "options", dict(self.options))
 
     def validate(self) -> None:
         """Raise ValueError (with ``key`` set) for a value python-can would refuse or misread."""
@@ -95,6 +95,12 @@ class CanBusSettings:
     def from_mapping(cls, mapping: Mapping[str, Any] | None, where: str) -> CanBusSettings:
         """Read settings from a mapping (a TOML table); ``where`` names it in errors."""
         return settings_from_mapping(cls, mapping, where)
+
+    def to_mapping(self) -> dict[str, Any]:
+        """The settings as a plain mapping that :meth:`from_mapping` reads back (e.g. as JSON)."""
+        values = dataclasses.asdict(self)
+        values["options"] = dict(self.options)
+        return values
 
     def bus_arguments(self) -> dict[str, Any]:
         """The keyword arguments for ``can.Bus`` these settings stand for."""

@@ -1,0 +1,88 @@
+"""Skips for the `vcan` and `multicast` markers, and the shared CAN / namespace fixtures."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import pytest
+
+from drivers.canbus import kernel_has_socketcan, network_interface_is_up
+from drivers.testing import (
+    NamespaceUnavailable,
+    NetworkNamespace,
+    ReadyProcess,
+    network_namespace_problem,
+    private_network_namespace,
+    start_ready_process,
+)
+
+VCAN_CHANNEL = os.environ.get("LADDER_VCAN_CHANNEL", "vcan0")
+HOW_TO_RUN_VCAN = (
+    f"run `sudo ./vcan_setup.sh {VCAN_CHANNEL}` on a kernel with CAN, "
+    "or `tools/vcan-vm` to run them in a VM"
+)
+
+
+def vcan_skip_reason() -> str | None:
+    """Why the `vcan` tests cannot run here (None when the channel is up)."""
+    if not kernel_has_socketcan():
+        return f"needs SocketCAN {VCAN_CHANNEL}, and this kernel has no CAN: {HOW_TO_RUN_VCAN}"
+    up = network_interface_is_up(VCAN_CHANNEL)
+    if up is None:
+        return f"needs SocketCAN {VCAN_CHANNEL}, which does not exist: {HOW_TO_RUN_VCAN}"
+    if not up:
+        return f"needs SocketCAN {VCAN_CHANNEL}, which is down: {HOW_TO_RUN_VCAN}"
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    reasons: dict[str, str | None] = {}
+    for item in items:
+        if "vcan" in item.keywords:
+            if "vcan" not in reasons:
+                reasons["vcan"] = vcan_skip_reason()
+            if reasons["vcan"]:
+                item.add_marker(pytest.mark.skip(reason=reasons["vcan"]))
+        if "multicast" in item.keywords:
+            if "multicast" not in reasons:
+                problem = network_namespace_problem()
+                reasons["multicast"] = problem and f"needs a private network namespace: {problem}"
+            if reasons["multicast"]:
+                item.add_marker(pytest.mark.skip(reason=reasons["multicast"]))
+
+
+@pytest.fixture
+def vcan_channel() -> str:
+    """The SocketCAN channel the `vcan` tests use (skips when it is not up)."""
+    reason = vcan_skip_reason()
+    if reason:
+        pytest.skip(reason)
+    return VCAN_CHANNEL
+
+
+@pytest.fixture
+def network_namespace() -> Iterator[NetworkNamespace]:
+    """A private network namespace with multicast on loopback, for `udp_multicast` buses."""
+    try:
+        namespace = private_network_namespace()
+    except NamespaceUnavailable as error:
+        pytest.skip(f"needs a private network namespace: {error}")
+    with namespace:
+        yield namespace
+
+
+@pytest.fixture
+def start_peer() -> Iterator[Callable[..., ReadyProcess]]:
+    """``start_peer(argv, **options)``: :func:`start_ready_process`, stopped after the test."""
+    started: list[ReadyProcess] = []
+
+    def start(argv: Sequence[str], **options: Any) -> ReadyProcess:
+        process = start_ready_process(argv, **options)
+        started.append(process)
+        return process
+
+    yield start
+    for process in reversed(started):
+        process.stop()
