@@ -443,7 +443,8 @@ class Cia402Drive(Drive):
         if self._recovery_thread is not None or now < self._next_recovery_at:
             return
         last = self._watch.last_heartbeat
-        if last is None or last <= self._offline_since:
+        rebooted = self._watch.bootups != self._bootups_seen
+        if not rebooted and (last is None or last <= self._offline_since):
             return  # not heard from since it went away
         self._recovery_result = None
         self._recovery_thread = threading.Thread(

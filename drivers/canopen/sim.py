@@ -474,7 +474,9 @@ class SimulatedCia402Drive(SimulatedNode):
             limit = self._object_value(0x6083, 6000)
         else:
             limit = self._object_value(0x6084, 6000)
-        if self.cia402_state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE):
+        if self.cia402_state is Cia402State.QUICK_STOP_ACTIVE:
+            rate = -math.copysign(limit, self.velocity)  # a linear ramp, as drives brake
+        elif self.cia402_state is Cia402State.OPERATION_ENABLED:
             rate = (target - self.velocity) / self.time_constant_s
         else:
             rate = -self.velocity / self.time_constant_s  # power stage off: coasts down
