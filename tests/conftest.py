@@ -43,6 +43,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if "vcan" in item.keywords:
             if "vcan" not in reasons:
                 reasons["vcan"] = vcan_skip_reason()
+                if reasons["vcan"] and os.environ.get("LADDER_REQUIRE_VCAN") == "1":
+                    # The VM stage: a skipped vcan test there would hide a broken stage.
+                    raise pytest.UsageError(f"LADDER_REQUIRE_VCAN=1 but {reasons['vcan']}")
             if reasons["vcan"]:
                 item.add_marker(pytest.mark.skip(reason=reasons["vcan"]))
         if "multicast" in item.keywords:
