@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import socket
@@ -13,13 +14,15 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from pymodbus.client import ModbusTcpClient
 
 from drivers.base import DriveState
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
 from drivers.serial.ptypair import PtyPair
 
-REPO = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
 TICK_S = 0.02
 
 
@@ -178,3 +181,64 @@ def loop() -> DriveLoop:
 def tcp_port() -> int:
     """A TCP port free on loopback just now."""
     return free_tcp_port()
+
+
+class PymodbusSimulator:
+    """pymodbus's own simulator (``pymodbus.simulator`` CLI) in a subprocess, on a JSON config."""
+
+    def __init__(self, tmp_path: Path, port: int, http_port: int) -> None:
+        config = json.loads((HERE / "pymodbus_simulator.json").read_text())
+        config["server_list"]["server"]["port"] = port
+        self.json_file = tmp_path / "pymodbus_simulator.json"
+        self.json_file.write_text(json.dumps(config))
+        self.port = port
+        self.http_port = http_port
+        self.process: subprocess.Popen[bytes] | None = None
+        self.log = tmp_path / "pymodbus_simulator.log"
+
+    def start(self, timeout_s: float = 30.0) -> PymodbusSimulator:
+        executable = Path(sys.executable).with_name("pymodbus.simulator")
+        environment = dict(os.environ, PYTHONPATH=f"{HERE}{os.pathsep}{REPO}")
+        with open(self.log, "ab") as log:
+            self.process = subprocess.Popen(
+                [str(executable), "--json_file", str(self.json_file), "--modbus_server", "server",
+                 "--modbus_device", "device", "--http_host", "127.0.0.1",
+                 "--http_port", str(self.http_port), "--log", "error",
+                 "--custom_actions_module", "pymodbus_sim_actions"],
+                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=str(HERE),
+                env=environment,
+            )
+        deadline = time.monotonic() + timeout_s
+        while True:  # the simulator prints no ready line: wait until its port accepts
+            if self.process.poll() is not None:
+                raise RuntimeError(f"pymodbus simulator exited: {self.log.read_text()[-2000:]}")
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.2).close()
+                return self
+            except OSError:
+                if time.monotonic() > deadline:
+                    self.kill()
+                    raise TimeoutError("pymodbus simulator did not listen in time") from None
+                time.sleep(0.05)
+
+    def set_stall(self, stalled: bool) -> None:
+        """Write the stall flag (register 20: the drive stops following) from a client of our own."""
+        client = ModbusTcpClient("127.0.0.1", port=self.port, timeout=1)
+        assert client.connect()
+        try:
+            assert not client.write_register(20, int(stalled), device_id=1).isError()
+        finally:
+            client.close()
+
+    def kill(self) -> None:
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait(10)
+            self.process = None
+
+
+@pytest.fixture
+def pymodbus_simulator(tmp_path: Path) -> Iterator[PymodbusSimulator]:
+    simulator = PymodbusSimulator(tmp_path, free_tcp_port(), free_tcp_port()).start()
+    yield simulator
+    simulator.kill()
