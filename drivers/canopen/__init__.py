@@ -5,6 +5,7 @@
 the simulated drive and BMS (``python -m drivers.canopen.sim``).
 """
 
+from drivers.canopen.battery import CanOpenBattery
 from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.network import CanOpenNetwork
 from drivers.canopen.settings import (
@@ -14,6 +15,7 @@ from drivers.canopen.settings import (
 )
 
 __all__ = [
+    "CanOpenBattery",
     "CanOpenBatterySettings",
     "CanOpenNetwork",
     "CanOpenNetworkSettings",
