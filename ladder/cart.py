@@ -33,6 +33,14 @@ class CartDefinition:
     def shutdown(self) -> None:
         """Leave the hardware safe. Called once on stop, also after a failed ``init()``."""
 
+    def diagnostics(self) -> Mapping[str, Mapping[str, Any]]:
+        """Health of the cart's devices for dashboards and metrics: device name -> values.
+
+        A drive's values should include ``"state"``; numbers are exported as gauges. The default
+        has no devices. Called off the loop threads, so it should only read.
+        """
+        return {}
+
     def toast(self, text: str, *, level: str = "info") -> Toast | None:
         """Post a toast from the cart to the host's subscribers and dashboard."""
         toasts = self._ladder_toasts

@@ -73,13 +73,36 @@ def read_config(path: str | None) -> dict[str, Any] | None:
         raise LadderError(f"config {path!r}: not valid TOML: {error}") from None
 
 
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` or ``PORT`` (on 127.0.0.1)."""
+    host, _, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise LadderError(f"--dashboard {text!r}: expected HOST:PORT or PORT") from None
+    if not 0 <= number <= 65535:
+        raise LadderError(f"--dashboard {text!r}: port {number} is out of range")
+    return (host.strip("[]") or "127.0.0.1", number)
+
+
 def _host_run(
-    target: str, config: dict[str, Any] | None, duration: float | None, live: bool, interactive: bool
+    target: str,
+    config: dict[str, Any] | None,
+    duration: float | None,
+    live: bool,
+    interactive: bool,
+    dashboard: tuple[str, int] | None = None,
 ) -> int:
     cart_class = load_cart_class(target)
     host = CartHost(cart_class, config)
     toasts: list[str] = []
     host.toasts.subscribe(lambda toast: toasts.append(toast.describe()))
+    server = None
+    if dashboard is not None:
+        from ladder.dashboard import start_dashboard
+
+        server = start_dashboard(host, dashboard)
+        print(f"dashboard: {server.url} (token for writes: {server.token})", flush=True)
 
     def show() -> None:
         view = [
@@ -101,6 +124,9 @@ def _host_run(
     except CartInitError as error:
         logger.error("%s", error)
         return EXIT_FAILURE
+    finally:
+        if server is not None:
+            server.stop()
     stats = host.stats()
     print(console.summary(stats), flush=True)
     if stats and all(loop.state is LoopState.ENDED for loop in stats.values()):
@@ -110,13 +136,15 @@ def _host_run(
 
 def command_run(arguments: argparse.Namespace) -> int:
     config = read_config(arguments.config)
-    return _host_run(arguments.cart, config, arguments.duration, arguments.status, False)
+    dashboard = parse_address(arguments.dashboard) if arguments.dashboard else None
+    return _host_run(arguments.cart, config, arguments.duration, arguments.status, False, dashboard)
 
 
 def command_bench(arguments: argparse.Namespace) -> int:
     config = read_config(arguments.config)
     interactive = sys.stdout.isatty()
-    return _host_run(arguments.cart, config, arguments.duration, True, interactive)
+    dashboard = None if arguments.no_dashboard else parse_address(arguments.dashboard)
+    return _host_run(arguments.cart, config, arguments.duration, True, interactive, dashboard)
 
 
 def command_check(arguments: argparse.Namespace) -> int:
@@ -157,12 +185,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", help="TOML file handed to the cart as its config")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     run.add_argument("--status", action="store_true", help="print the loops' status every second")
+    run.add_argument("--dashboard", metavar="HOST:PORT", help="serve the web dashboard (off by default)")
     run.set_defaults(handler=command_run)
 
     bench = commands.add_parser("bench", help="run a cart with a live status view")
     bench.add_argument("cart", nargs="?", default=EXAMPLE_CART)
     bench.add_argument("--config")
     bench.add_argument("--duration", type=float, metavar="S")
+    bench.add_argument(
+        "--dashboard", metavar="HOST:PORT", default="127.0.0.1:8765",
+        help="where to serve the web dashboard (default 127.0.0.1:8765)",
+    )
+    bench.add_argument("--no-dashboard", action="store_true", help="do not serve the dashboard")
     bench.set_defaults(handler=command_bench)
 
     check = commands.add_parser("check", help="load a cart and list its loops and fields")

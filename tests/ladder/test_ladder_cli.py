@@ -150,7 +150,7 @@ def test_bad_config_file(plugin: Path, tmp_path: Path):
 
 
 def test_bench_runs_the_example_cart_for_a_duration():
-    result = ladder("bench", "--duration", "2.5")
+    result = ladder("bench", "--duration", "2.5", "--no-dashboard")
     assert result.returncode == 0, result.stderr
     summary = {line.split(":")[0]: line for line in result.stdout.splitlines() if " ticks every " in line}
     assert set(summary) == {"Control", "Battery", "Diagnostics"}
