@@ -1,10 +1,11 @@
-"""The web dashboard of a running host (being built; see start_dashboard)."""
+"""The web dashboard of a running host: a live page, field writes with a token, and /metrics.
+
+``start_dashboard(host, (bind_host, port))`` serves it in the background and returns a
+:class:`DashboardServer` with ``url``, ``token`` and ``stop()``.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+from ladder.dashboard.server import TOKEN_HEADER, DashboardError, DashboardServer, start_dashboard
 
-
-def start_dashboard(host: Any, address: tuple[str, int]) -> Any:
-    """Serve the dashboard for ``host`` on ``address``; returns a handle with url, token, stop()."""
-    raise NotImplementedError("the dashboard is not built yet")
+__all__ = ["TOKEN_HEADER", "DashboardError", "DashboardServer", "start_dashboard"]

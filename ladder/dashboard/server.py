@@ -1,0 +1,385 @@
+"""The dashboard's web server: the page, its live WebSocket stream, field writes and /metrics.
+
+It runs on a thread of its own with its own asyncio loop, so nothing it does runs on a loop
+thread. One sampler reads the host a few times a second while at least one page is connected,
+encodes the sample once, and offers the same text to every page; a page still receiving the
+previous sample skips this one rather than queueing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import secrets
+import threading
+from importlib import resources
+from typing import Any
+
+from aiohttp import WSCloseCode, web
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from ladder.dashboard.metrics import HostCollector, ToastCounter, make_registry
+from ladder.dashboard.snapshot import (
+    DiagnosticsReader,
+    describe_host,
+    describe_toast,
+    plain_value,
+    sample_host,
+)
+from ladder.errors import LadderError
+from ladder.fields import FieldKind, fields_of
+from ladder.toasts import Toast
+
+logger = logging.getLogger("ladder.dashboard")
+
+TOKEN_HEADER = "X-Ladder-Token"
+_STATIC = {
+    "/": ("index.html", "text/html"),
+    "/dashboard.js": ("dashboard.js", "text/javascript"),
+    "/dashboard.css": ("dashboard.css", "text/css"),
+}
+_SEND_TIMEOUT_S = 5.0
+
+
+class DashboardError(LadderError):
+    """The dashboard could not start (the message names the address and the cause)."""
+
+
+def _encode(message: dict[str, Any]) -> str:
+    return json.dumps(message, separators=(",", ":"), allow_nan=False)
+
+
+def format_address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+class _Page:
+    """One connected page and whether a send to it is still in flight."""
+
+    __slots__ = ("socket", "sending", "skipped")
+
+    def __init__(self, socket: web.WebSocketResponse) -> None:
+        self.socket = socket
+        self.sending = False
+        self.skipped = 0
+
+
+class DashboardServer:
+    """A running dashboard: ``url``, ``token`` (needed for writes), ``stop()``."""
+
+    def __init__(
+        self,
+        host: Any,
+        address: tuple[str, int],
+        *,
+        token: str | None = None,
+        sample_interval_s: float = 0.25,
+    ) -> None:
+        bind_host, port = address
+        if not isinstance(port, int) or not 0 <= port <= 65535:
+            raise DashboardError(f"dashboard: port {port!r} is not a port number (0-65535)")
+        if not sample_interval_s > 0:
+            raise DashboardError(f"dashboard: sample_interval_s must be > 0, got {sample_interval_s!r}")
+        if token is not None and not token:
+            raise DashboardError("dashboard: an empty token would let anyone write; pass None for a new one")
+        self.host = host
+        self.bind_host = bind_host
+        self.requested_port = port
+        self.port: int | None = None
+        self.token = token if token is not None else secrets.token_urlsafe(18)
+        self.sample_interval_s = sample_interval_s
+        self.fields = fields_of(host.cart_class)
+        self._fields_by_name = {field.name: field for field in self.fields}
+        self._diagnostics = DiagnosticsReader()
+        self.toast_counter = ToastCounter()
+        self._pages: set[_Page] = set()
+        self._registry = make_registry(
+            HostCollector(host, self.toast_counter, DiagnosticsReader(), self._pages)
+        )
+        self._static = {
+            route: (resources.files("ladder.dashboard").joinpath(name).read_bytes(), kind)
+            for route, (name, kind) in _STATIC.items()
+        }
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._start_error: BaseException | None = None
+        self._stop_requested: asyncio.Event | None = None
+        self._sampler: asyncio.Task[None] | None = None
+        self._unsubscribe: Any = None
+        self._stop_lock = threading.Lock()
+        self._stopped = False
+        self.samples_sent = 0
+
+    @property
+    def url(self) -> str:
+        """Where the page is, with the real port once bound."""
+        port = self.port if self.port is not None else self.requested_port
+        return f"http://{format_address(self.bind_host, port)}/"
+
+    @property
+    def clients(self) -> int:
+        """How many pages are connected."""
+        return len(self._pages)
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Bind and start serving; returns once the socket listens. Raises DashboardError."""
+        self._thread = threading.Thread(target=self._serve, name="ladder-dashboard", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            self.stop()
+            raise DashboardError(
+                f"dashboard: did not start listening on {format_address(self.bind_host, self.requested_port)} "
+                f"within {timeout_s:g} s"
+            )
+        if self._start_error is not None:
+            self._stopped = True
+            raise DashboardError(
+                f"dashboard: cannot listen on {format_address(self.bind_host, self.requested_port)}: "
+                f"{self._start_error}"
+            ) from self._start_error
+        for toast in self.host.toasts.recent():
+            self.toast_counter.add(toast)
+        self._unsubscribe = self.host.toasts.subscribe(self._toast_arrived)
+        logger.info("dashboard serving %s", self.url)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Close the pages and the socket; bounded by ``timeout_s``. Idempotent."""
+        with self._stop_lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+        loop, requested = self._loop, self._stop_requested
+        if loop is not None and requested is not None:
+            try:
+                loop.call_soon_threadsafe(requested.set)
+            except RuntimeError:
+                pass  # the loop has already closed
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                logger.error("dashboard did not stop within %.1f s", timeout_s)
+        logger.info("dashboard stopped")
+
+    # --- the server thread ---
+
+    def _serve(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        runner: web.AppRunner | None = None
+        try:
+            self._stop_requested = asyncio.Event()
+            runner = loop.run_until_complete(self._listen())
+        except BaseException as error:
+            self._start_error = error
+            if runner is not None:
+                loop.run_until_complete(runner.cleanup())
+            loop.close()
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            loop.run_until_complete(self._stop_requested.wait())
+            loop.run_until_complete(self._close(runner))
+        except Exception:
+            logger.exception("dashboard server failed")
+        finally:
+            loop.close()
+
+    async def _listen(self) -> web.AppRunner:
+        app = web.Application()
+        app.router.add_get("/", self._static_file)
+        app.router.add_get("/dashboard.js", self._static_file)
+        app.router.add_get("/dashboard.css", self._static_file)
+        app.router.add_get("/ws", self._websocket)
+        app.router.add_get("/api/state", self._state)
+        app.router.add_post("/api/fields/{name}", self._write_field)
+        app.router.add_get("/metrics", self._metrics)
+        runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=1.0)
+        await runner.setup()
+        try:
+            site = web.TCPSite(runner, self.bind_host, self.requested_port)
+            await site.start()
+        except BaseException:
+            await runner.cleanup()
+            raise
+        self.port = runner.addresses[0][1]
+        return runner
+
+    async def _close(self, runner: web.AppRunner) -> None:
+        if self._sampler is not None:
+            self._sampler.cancel()
+        await asyncio.gather(
+            *(page.socket.close(code=WSCloseCode.GOING_AWAY, message=b"dashboard stopping")
+              for page in list(self._pages)),
+            return_exceptions=True,
+        )
+        await runner.cleanup()
+
+    async def _static_file(self, request: web.Request) -> web.Response:
+        body, kind = self._static[request.path]
+        return web.Response(body=body, content_type=kind, charset="utf-8",
+                            headers={"Cache-Control": "no-cache"})
+
+    def _hello(self) -> dict[str, Any]:
+        hello = describe_host(self.host)
+        hello["type"] = "hello"
+        hello["toasts"] = [describe_toast(toast) for toast in self.host.toasts.recent()]
+        hello["sample"] = sample_host(self.host, self.fields, self._diagnostics)
+        return hello
+
+    async def _state(self, _request: web.Request) -> web.Response:
+        return web.json_response(self._hello(), dumps=_encode)
+
+    async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
+        socket = web.WebSocketResponse(heartbeat=20.0, max_msg_size=65536, timeout=1.0)
+        await socket.prepare(request)
+        page = _Page(socket)
+        await socket.send_str(_encode(self._hello()))
+        self._pages.add(page)
+        if self._sampler is None or self._sampler.done():
+            self._sampler = asyncio.get_running_loop().create_task(self._sample_while_watched())
+        try:
+            async for _message in socket:
+                pass  # the page only listens; writes come as POST requests
+        finally:
+            self._pages.discard(page)
+        return socket
+
+    async def _sample_while_watched(self) -> None:
+        loop = asyncio.get_running_loop()
+        next_time = loop.time()
+        while self._pages:
+            try:
+                text = _encode(sample_host(self.host, self.fields, self._diagnostics))
+            except Exception:
+                logger.exception("dashboard: reading the host failed")
+            else:
+                self._offer(text)
+                self.samples_sent += 1
+            next_time += self.sample_interval_s
+            now = loop.time()
+            if next_time < now:
+                next_time = now  # fell behind (a long pause): keep the rate, drop the backlog
+            await asyncio.sleep(next_time - now)
+
+    def _offer(self, text: str) -> None:
+        for page in list(self._pages):
+            if page.sending:
+                page.skipped += 1
+                continue
+            page.sending = True
+            asyncio.get_running_loop().create_task(self._send(page, text))
+
+    async def _send(self, page: _Page, text: str) -> None:
+        try:
+            await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
+        except (ConnectionError, RuntimeError, asyncio.TimeoutError) as error:
+            logger.info("dashboard: dropping a page that stopped receiving (%s)", type(error).__name__)
+            self._pages.discard(page)
+            await page.socket.close()
+        finally:
+            page.sending = False
+
+    def _toast_arrived(self, toast: Toast) -> None:
+        """Toast subscriber: runs on the toast dispatcher's thread."""
+        self.toast_counter.add(toast)
+        loop = self._loop
+        if loop is None or not self._pages:
+            return
+        text = _encode({"type": "toast", **describe_toast(toast)})
+        try:
+            loop.call_soon_threadsafe(self._push_toast, text)
+        except RuntimeError:
+            pass  # the server has stopped
+
+    def _push_toast(self, text: str) -> None:
+        for page in list(self._pages):
+            asyncio.get_running_loop().create_task(self._send_toast(page, text))
+
+    async def _send_toast(self, page: _Page, text: str) -> None:
+        try:
+            await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
+        except (ConnectionError, RuntimeError, asyncio.TimeoutError):
+            self._pages.discard(page)
+
+    async def _metrics(self, _request: web.Request) -> web.Response:
+        body = generate_latest(self._registry)
+        return web.Response(body=body, headers={"Content-Type": CONTENT_TYPE_LATEST})
+
+    # --- writes ---
+
+    def _token_refusal(self, request: web.Request) -> web.Response | None:
+        supplied = request.headers.get(TOKEN_HEADER, "")
+        if not supplied:
+            authorization = request.headers.get("Authorization", "")
+            if authorization.lower().startswith("bearer "):
+                supplied = authorization[7:].strip()
+        if not supplied:
+            return _refuse(
+                401, "read-only: writing a field needs the token the ladder command printed at start"
+            )
+        if not secrets.compare_digest(supplied.encode(), self.token.encode()):
+            return _refuse(403, "wrong token: use the one the ladder command printed at start")
+        return None
+
+    async def _write_field(self, request: web.Request) -> web.Response:
+        refusal = self._token_refusal(request)
+        if refusal is not None:
+            logger.warning("dashboard: write to %r refused: %s", request.match_info["name"],
+                           json.loads(refusal.text)["error"])
+            return refusal
+        name = request.match_info["name"]
+        field = self._fields_by_name.get(name)
+        cart_name = self.host.cart_class.__name__
+        if field is None:
+            return _refuse(404, f"cart {cart_name} has no field {name!r}")
+        if field.kind is not FieldKind.UPPER_IO:
+            return _refuse(
+                403, f"field {name!r} is {field.kind.value}: only upper_io fields can be written"
+            )
+        try:
+            body = await request.json()
+        except (ValueError, UnicodeDecodeError):
+            return _refuse(400, f'field {name!r}: the request body must be JSON like {{"value": 1.5}}')
+        if not isinstance(body, dict) or "value" not in body:
+            return _refuse(400, f'field {name!r}: the request body must be JSON like {{"value": 1.5}}')
+        try:
+            value = field.coerce(body["value"])
+        except ValueError as error:
+            return _refuse(400, str(error))
+        cart = self.host.cart
+        if cart is None:
+            return _refuse(409, f"cart {cart_name} is not started yet; field {name!r} is unchanged")
+        previous = getattr(cart, name)
+        setattr(cart, name, value)
+        logger.info("dashboard: cart %s field %s set to %r (was %r)", cart_name, name, value, previous)
+        return web.json_response(
+            {"field": name, "value": plain_value(value), "previous": plain_value(previous)},
+            dumps=_encode,
+        )
+
+
+def _refuse(status: int, message: str) -> web.Response:
+    return web.json_response({"error": message}, status=status)
+
+
+def start_dashboard(
+    host: Any,
+    address: tuple[str, int],
+    *,
+    token: str | None = None,
+    sample_interval_s: float = 0.25,
+) -> DashboardServer:
+    """Serve the dashboard of ``host`` on exactly ``address`` (port 0: any free port).
+
+    Returns at once with the server listening in the background: ``url`` has the real port,
+    ``token`` is what a page needs to write upper_io fields (a fresh random one unless given),
+    ``stop()`` ends it. Raises :class:`DashboardError` when the address cannot be bound.
+    """
+    server = DashboardServer(host, address, token=token, sample_interval_s=sample_interval_s)
+    server.start()
+    return server
