@@ -157,13 +157,13 @@ class SlavePeer:
     def _on_nmt_command(self, can_id: int, data: bytearray, timestamp: float) -> None:
         command, node_id = data[0], data[1]
         if node_id in (0, self.node.id) and command in (0x81, 0x82):
-            self._maps_stale = True
-            # A gap after the boot-up, or the first heartbeat hides it from the master.
-            threading.Timer(0.01, self._boot).start()
-
-    def _boot(self) -> None:
-        self.node.nmt.send_command(0x82)  # INITIALISING: sends the boot-up message
-        threading.Timer(0.02, self.node.nmt.send_command, (0x80,)).start()  # PRE-OPERATIONAL
+            with self._lock:
+                self._maps_stale = True
+            # Done here on the notifier thread, not on a timer: a timer thread racing the SDO
+            # server over 0x1017 left the heartbeat reporting INITIALISING for good. The master
+            # sees the boot-up anyway (it takes every heartbeat message through a callback).
+            self.node.nmt.send_command(0x82)  # INITIALISING: sends the boot-up message
+            self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: heartbeat from 0x1017 on
 
 
 def main(argv: list[str]) -> int:
