@@ -51,7 +51,6 @@ logger = logging.getLogger("ladder.drivers.canopen.sim")
 
 BOOTUP_TO_HEARTBEAT_S = 0.01
 HEARTBEAT_ERROR = 0x8130  # EMCY "life guard error or heartbeat error"
-NMT_OPERATIONAL = 5
 
 
 def _mapping_entries(node: canopen.LocalNode, mapping_index: int) -> list[tuple[int, int, int]]:
