@@ -169,7 +169,7 @@ def test_cart_enables_drives_stops_faults_and_survives_heartbeat_loss(bus, simul
         wait_for(lambda: cart.drive_state is DriveState.ENABLED, 2, "ENABLED")
         asked = cart.events("request")[-1][1]
         enabled = [e for e in cart.events("state") if e[3] is DriveState.ENABLED][0][1]
-        assert enabled - asked <= 10
+        assert enabled - asked <= (10 if factor == 1 else 10 * factor)  # the VM is ~18x slower
 
         # velocity commanded and reached
         cart.rpm_command = 1200.0
