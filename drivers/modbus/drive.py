@@ -2,8 +2,10 @@
 
 Each ``write()`` hands this tick's control word and setpoint to a background exchange (see
 :mod:`drivers.modbus.link` for why) and each ``read()`` takes the latest feedback it published;
-neither waits on the bus. When feedback is older than ``stale_after_s`` the drive reads as
-OFFLINE. Exception responses to the cyclic exchange are counted and kept in
+neither waits on the bus. Every distinct control word a ``write()`` hands over reaches the device,
+in order, even when the exchange is busy for several ticks (see :class:`ControlWordQueue`), so no
+fault-reset, enable or quick-stop edge is lost. When feedback is older than ``stale_after_s``
+the drive reads as OFFLINE. Exception responses to the cyclic exchange are counted and kept in
 ``last_error`` (a :class:`ModbusExceptionError` naming register and reason); the blocking
 ``read_register`` / ``write_register`` calls (for ``init()`` and tools) raise them.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,11 +46,78 @@ class ModbusDriveSettings:
     def validate(self) -> None:
         if self.stale_after_s <= 0:
             raise ValueError(f"stale_after_s: must be positive, got {self.stale_after_s}")
+        if self.close_timeout_s <= 0:
+            raise ValueError(f"close_timeout_s: must be positive, got {self.close_timeout_s}")
 
     @classmethod
     def from_mapping(cls, mapping: Any, where: str = "modbus drive") -> ModbusDriveSettings:
         """Settings from a TOML table or dict; a clear :class:`ConfigError` on bad input."""
         return settings_from_mapping(cls, mapping, where)
+
+
+class ControlWordQueue:
+    """The control words ``write()`` handed over, each sent to the device at least once, in order.
+
+    Consecutive equal words count as one. A word leaves the queue only once a write carrying it
+    was answered, so a busy or failing exchange delays it but never drops it. One word goes out
+    per exchange (one per tick at most), so the device sees each for a whole tick: a pulse
+    shorter than the device's own scan could be missed.
+
+    While the link is down only the last word with ``keep_mask`` bits (the fault reset) and the
+    latest word are kept: replaying stale enables to a drive that comes back would be unsafe.
+    The same collapse bounds the queue at ``limit`` words.
+    """
+
+    def __init__(self, keep_mask: int, initial: int = 0, limit: int = 16) -> None:
+        self._keep_mask = keep_mask
+        self._limit = limit
+        self._lock = threading.Lock()
+        self._pending: deque[int] = deque()
+        self._current = initial
+
+    def hand_over(self, word: int) -> None:
+        """Queue ``word`` unless it equals the word queued (or in force) last."""
+        with self._lock:
+            last = self._pending[-1] if self._pending else self._current
+            if word == last:
+                return
+            self._pending.append(word)
+            if len(self._pending) > self._limit:
+                self._collapse_locked()
+
+    def next_word(self) -> int:
+        """The word the next exchange sends: the oldest unsent one, else the one in force."""
+        with self._lock:
+            return self._pending[0] if self._pending else self._current
+
+    def sent(self, word: int) -> None:
+        """Record that a write carrying ``word`` was answered by the device."""
+        with self._lock:
+            if self._pending and self._pending[0] == word:
+                self._current = self._pending.popleft()
+            elif not self._pending:
+                self._current = word
+
+    def collapse(self) -> None:
+        """Keep only the last word with ``keep_mask`` bits and the latest word."""
+        with self._lock:
+            self._collapse_locked()
+
+    def _collapse_locked(self) -> None:
+        if not self._pending:
+            return
+        latest = self._pending[-1]
+        kept = [word for word in self._pending if word & self._keep_mask][-1:]
+        self._pending.clear()
+        self._pending.extend(kept)
+        if latest not in kept:
+            self._pending.append(latest)
+
+    @property
+    def pending(self) -> int:
+        """How many words wait to be sent."""
+        with self._lock:
+            return len(self._pending)
 
 
 @dataclass
@@ -67,13 +137,17 @@ class ModbusDrive(Drive):
         self.registers = settings.registers
         self._named = self.registers.named_registers()
         self._read_plan = plan_reads(self._named, ("actual", "status", "fault_code"))
+        self._control_words = ControlWordQueue(
+            keep_mask=1 << self.registers.control_fault_reset_bit, initial=0
+        )
         self._link = ModbusLink(self.name, settings.link)
-        self._worker = ExchangeWorker(self._link, self._exchange, self._link_down)
+        self._worker = ExchangeWorker(
+            self._link, self._exchange, self._link_down, self._control_words.collapse
+        )
         self._lock = threading.Lock()
         self._wanted = WantedState.DISABLED
         self._velocity_rpm = 0.0
         self._reset_requested = False
-        self._pending_control = 0
         self._pending_setpoint = 0.0
         self._published = _Feedback()
         self._feedback = _Feedback()
@@ -133,13 +207,12 @@ class ModbusDrive(Drive):
     def write(self) -> None:
         control = self._control_word()
         with self._lock:
-            self._pending_control = control
             self._pending_setpoint = (
                 self._velocity_rpm if self._wanted is WantedState.ENABLED else 0.0
             )
-        if self._reset_requested and control & (1 << self.registers.control_fault_reset_bit):
-            # The reset bit goes out on this exchange only; the next one clears it (an edge).
-            self._reset_requested = False
+        # A reset word is handed over once; the next tick's word clears the bit (an edge).
+        self._reset_requested = False
+        self._control_words.hand_over(control)
         self._worker.wake()
 
     def _control_word(self) -> int:
@@ -186,11 +259,19 @@ class ModbusDrive(Drive):
     # --- background exchange -------------------------------------------------------------
 
     def _exchange(self) -> None:
+        control = self._control_words.next_word()
         with self._lock:
-            control, setpoint = self._pending_control, self._pending_setpoint
-        self._exchange_once(control, setpoint)
+            setpoint = self._pending_setpoint
+        self._write_commands(control, setpoint)
+        self._control_words.sent(control)
+        self._read_feedback()
 
     def _exchange_once(self, control: int, setpoint: float, feedback: bool = True) -> None:
+        self._write_commands(control, setpoint)
+        if feedback:
+            self._read_feedback()
+
+    def _write_commands(self, control: int, setpoint: float) -> None:
         registers = self.registers
         control_words = registers.control.encode_raw(control)
         setpoint_words = registers.setpoint.encode(setpoint)
@@ -201,8 +282,8 @@ class ModbusDrive(Drive):
         else:
             self._link.write_words("setpoint", registers.setpoint.address, setpoint_words)
             self._link.write_words("control", registers.control.address, control_words)
-        if not feedback:
-            return
+
+    def _read_feedback(self) -> None:
         values: dict[str, float] = {}
         for span in self._read_plan:
             words = self._link.read_span(span)
@@ -220,6 +301,7 @@ class ModbusDrive(Drive):
             self._published = published
 
     def _link_down(self) -> None:
+        self._control_words.collapse()
         logger.debug("%s: link down, feedback goes stale", self.name)
 
     # --- commands ------------------------------------------------------------------------
@@ -287,8 +369,9 @@ class ModbusDrive(Drive):
             "online": self._state is not DriveState.OFFLINE,
             "state": self._state.value,
             "feedback_age_ms": None if age is None else round(age * 1000, 1),
+            "commands_pending": self._control_words.pending,
             **self._worker.snapshot(),
         }
 
 
-__all__ = ["ModbusDrive", "ModbusDriveSettings", "ModbusExceptionError"]
+__all__ = ["ControlWordQueue", "ModbusDrive", "ModbusDriveSettings", "ModbusExceptionError"]

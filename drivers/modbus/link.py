@@ -54,6 +54,8 @@ class ModbusLinkSettings:
     def validate(self) -> None:
         if self.transport == "rtu" and not self.serial_port:
             raise ValueError("serial_port: required when transport is 'rtu'")
+        if self.baudrate <= 0:
+            raise ValueError(f"baudrate: must be positive, got {self.baudrate}")
         if not 0 < self.port <= 0xFFFF:
             raise ValueError(f"port: {self.port} outside 1..65535")
         if not 0 <= self.device_id <= 247:
@@ -61,7 +63,10 @@ class ModbusLinkSettings:
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s: must be positive, got {self.timeout_s}")
         if not 0 < self.reconnect_min_s <= self.reconnect_max_s:
-            raise ValueError("reconnect_min_s must be positive and <= reconnect_max_s")
+            raise ValueError(
+                f"reconnect_min_s: must be positive and <= reconnect_max_s, got "
+                f"{self.reconnect_min_s} and {self.reconnect_max_s}"
+            )
 
     def describe(self) -> str:
         """Where the device is, for messages."""
@@ -206,11 +211,16 @@ class ExchangeWorker:
     """
 
     def __init__(
-        self, link: ModbusLink, exchange: Callable[[], None], on_link_down: Callable[[], None]
+        self,
+        link: ModbusLink,
+        exchange: Callable[[], None],
+        on_link_down: Callable[[], None],
+        on_reconnected: Callable[[], None] | None = None,
     ) -> None:
         self.link = link
         self._exchange = exchange
         self._on_link_down = on_link_down
+        self._on_reconnected = on_reconnected
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -312,6 +322,8 @@ class ExchangeWorker:
         with self._lock:
             self.reconnects += 1
         logger.info("%s: reconnected to %s", self.link.device, self.link.settings.describe())
+        if self._on_reconnected is not None:
+            self._on_reconnected()
         return True
 
     def snapshot(self) -> dict[str, Any]:

@@ -17,7 +17,11 @@ Behaviour of the drive:
   read-only register → 0x02 (pymodbus's read-only convention); a setpoint beyond
   ``max_rpm`` → 0x03 (illegal data value); ``device_failure`` set → 0x04;
 - fault injection: :meth:`SimulatedDrive.inject_fault`, ``stall``; on the server ``silent``
-  (requests are swallowed) and ``delay_s`` (answers come late).
+  (requests are swallowed), ``delay_s`` (answers come late) and :meth:`SimulatedModbusServer.hold`
+  (answers wait until :meth:`~SimulatedModbusServer.release`, for tests that need the driver's
+  exchange to be busy at a known moment);
+- what the driver sent is kept: ``control_words`` (each control word written, in order, recent
+  ones) and ``fault_resets`` (rising edges of the reset bit).
 
 Command line (a later ``ladder sim`` verb calls :func:`main`)::
 
@@ -37,6 +41,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -177,6 +182,8 @@ class SimulatedDrive(_Peer):
         self.fault_code = 0
         self.stall = False
         self.writes = 0
+        self.fault_resets = 0
+        self.control_words: deque[int] = deque(maxlen=1024)
 
     def _bit(self, word: int, bit: int) -> bool:
         return bool(word & (1 << bit))
@@ -237,7 +244,9 @@ class SimulatedDrive(_Peer):
             reset_bit = self.register_map.control_fault_reset_bit
             if self._bit(control, reset_bit) and not self._bit(self.control, reset_bit):
                 self.fault_code = 0
+                self.fault_resets += 1
             self.control = control
+            self.control_words.append(control)
         self._last_write = self._clock()
         self.writes += 1
         return None
@@ -327,6 +336,8 @@ class SimulatedModbusServer:
         self.silent = False
         self.delay_s = 0.0
         self.address = ""
+        self.request_held = threading.Event()  # set while a request waits in hold()
+        self._released: asyncio.Event | None = None
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -350,6 +361,8 @@ class SimulatedModbusServer:
                 trace_packet=self._trace_packet,
             )
         self._stopped = asyncio.Event()
+        self._released = asyncio.Event()
+        self._released.set()
         await server.serve_forever(background=True)
         if self.tcp is not None:
             host, port = self.tcp
@@ -367,11 +380,41 @@ class SimulatedModbusServer:
 
     def _delayed(self, peer: _Peer):
         async def action(*arguments):
+            released = self._released
+            if released is not None and not released.is_set():
+                self.request_held.set()
+                await released.wait()
             if self.delay_s > 0:
                 await asyncio.sleep(self.delay_s)
             return await peer._action(*arguments)
 
         return action
+
+    def _call_in_loop(self, function, timeout_s: float = 5.0) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            raise RuntimeError("simulated Modbus server is not running")
+        done = threading.Event()
+
+        def call() -> None:
+            function()
+            done.set()
+
+        loop.call_soon_threadsafe(call)
+        if not done.wait(timeout_s):
+            raise TimeoutError(f"simulated Modbus server loop did not answer within {timeout_s} s")
+
+    def hold(self) -> None:
+        """Make every answer wait until :meth:`release`; ``request_held`` is set once one waits."""
+        assert self._released is not None, "start() the server first"
+        self.request_held.clear()
+        self._call_in_loop(self._released.clear)
+
+    def release(self) -> None:
+        """Let held and later requests be answered again."""
+        if self._released is not None:
+            self._call_in_loop(self._released.set)
+        self.request_held.clear()
 
     def _run(self) -> None:
         loop = asyncio.new_event_loop()
@@ -407,8 +450,11 @@ class SimulatedModbusServer:
         if self._thread is None:
             return
         loop, stopped = self._loop, self._stopped
+        released = self._released
         if loop is not None and stopped is not None and not loop.is_closed():
             try:
+                if released is not None:
+                    loop.call_soon_threadsafe(released.set)
                 loop.call_soon_threadsafe(stopped.set)
             except RuntimeError:
                 pass
