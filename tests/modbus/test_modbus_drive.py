@@ -172,3 +172,54 @@ def test_fault_bit_is_reported_and_reset_by_an_edge(
 def test_bad_settings_are_clear_errors(mapping: dict, named: str) -> None:
     with pytest.raises(ConfigError, match=named):
         ModbusDriveSettings.from_mapping(mapping, "cart.toml [drives.left]")
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("pty_vanishes", [False, True], ids=["server-killed", "server-and-pty-gone"])
+def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
+    loop, sim_process_factory, pty_pair, pty_vanishes: bool
+) -> None:
+    def start_server():
+        return sim_process_factory("drive", "--rtu", pty_pair.device_end).start()
+
+    server = start_server()
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping(
+            {
+                "name": "rtu-vfd",
+                "link": {"transport": "rtu", "serial_port": pty_pair.driver_end, "reconnect_max_s": 0.5},
+            }
+        )
+    )
+    drive.open()
+    try:
+        loop.reach_speed(drive, 1000.0)
+        assert drive.state is DriveState.ENABLED
+        errors_before = drive.diagnostics()["errors"]
+        server.kill()
+        if pty_vanishes:
+            pty_pair.stop()
+
+        durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
+        assert drive.state is DriveState.OFFLINE and drive.actual_velocity == 0.0
+        durations += loop.until(drive, lambda: False, 1.0)  # keeps ticking while it is down
+        assert max(durations) < TICK_BUDGET_S
+        down = drive.diagnostics()
+        assert down["online"] is False
+        assert down["link_errors"] >= 2 and down["errors"] > errors_before
+        assert "rtu-vfd" in down["last_error"]
+
+        if pty_vanishes:
+            pty_pair.start()
+        start_server()
+        durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
+        assert drive.state is DriveState.ENABLED
+        assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
+        assert max(durations) < TICK_BUDGET_S
+        # Back for good: a further second of ticks adds no error.
+        errors_back = drive.diagnostics()["errors"]
+        loop.until(drive, lambda: False, 1.0)
+        assert drive.diagnostics()["errors"] == errors_back
+        assert drive.state is DriveState.ENABLED
+    finally:
+        drive.close()
