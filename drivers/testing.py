@@ -150,6 +150,11 @@ class ReadyProcess:
                     break
                 self._changed.wait(remaining)
         status = self.popen.poll()
+        if status is None and self._output_ended:
+            try:  # its output closed: it is exiting, wait for the status
+                status = self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
         why = "timed out" if status is None else f"exited with status {status}"
         raise PeerProcessError(
             f"{self.name} {why} before printing {description}; its output:\n{self.output()}"
