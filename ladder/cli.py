@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import enum
+import importlib
+import json
 import logging
 import os
+import signal
 import sys
+import threading
+import time
 import tomllib
 from pathlib import Path
 from typing import Any, Sequence
@@ -13,14 +19,28 @@ from typing import Any, Sequence
 from ladder import console
 from ladder.cart import discover_loops
 from ladder.errors import CartInitError, LadderError
-from ladder.fields import fields_of
+from ladder.fields import FieldKind, fields_of
 from ladder.host import CartHost
-from ladder.plugins import PluginError, load_cart_class
+from ladder.plugins import PluginError, apply_loop_overrides, load_cart_class, packaged_configs
 from ladder.stats import LoopState
 
 logger = logging.getLogger("ladder.cli")
 
 EXAMPLE_CART = "carts.example:ExampleCart"
+#: What ``ladder bench`` runs with no arguments: the differential-drive cart on its bench config.
+DEFAULT_BENCH_CART = "diff_drive"
+#: Libraries whose INFO records are kept out of the cart's log unless --log-level debug.
+NOISY_LIBRARIES = ("canopen", "can", "pymodbus")
+#: Config tables the command consumes itself; the cart never sees them.
+COMMAND_TABLES = ("loops", "bench")
+#: The plugin module that starts a bench config's simulated peers (the runtime knows no buses).
+BENCH_PEERS_MODULE = "carts.bench"
+#: ``ladder sim KIND``: the simulated peers' own command lines, by kind.
+SIMULATOR_MODULES = {
+    "canopen": "drivers.canopen.sim",
+    "modbus": "drivers.modbus.sim",
+    "serial": "drivers.serial.sim",
+}
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -59,6 +79,10 @@ def configure_logging(level: str, log_format: str) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
+    if level.upper() != "DEBUG":
+        # The bus libraries narrate every NMT command at INFO; their warnings still show.
+        for library in NOISY_LIBRARIES:
+            logging.getLogger(library).setLevel(logging.WARNING)
 
 
 def read_config(path: str | None) -> dict[str, Any] | None:
@@ -85,28 +109,150 @@ def parse_address(text: str) -> tuple[str, int]:
     return (host.strip("[]") or "127.0.0.1", number)
 
 
+class CartRun:
+    """What one ``run`` / ``bench`` invocation is made of, resolved from the command line."""
+
+    def __init__(self, target: str, config_path: str | None, *, bench: bool) -> None:
+        self.target = target
+        base_class = load_cart_class(target)
+        if config_path is None and bench:
+            packaged = packaged_configs(base_class).get("bench")
+            config_path = str(packaged) if packaged is not None else None
+        self.config_path = config_path
+        self.source = config_path or "config"
+        raw = read_config(config_path)
+        self.raw_config = raw
+        self.bench_table = (raw or {}).get("bench") if bench else None
+        self.cart_class = apply_loop_overrides(base_class, (raw or {}).get("loops"), self.source)
+        self.config: dict[str, Any] | None = None
+        if raw is not None:
+            self.config = {key: value for key, value in raw.items() if key not in COMMAND_TABLES}
+
+    def check_config(self, config: dict[str, Any] | None) -> None:
+        """Validate the cart's tables with the cart's own ``check_config`` (when it has one)."""
+        check = getattr(self.cart_class, "check_config", None)
+        if check is None or config is None:
+            return
+        try:
+            check(config, self.source)
+        except (ValueError, TypeError, LookupError) as error:
+            raise LadderError(str(error)) from None
+
+
+def _start_bench_peers(run: CartRun) -> tuple[Any, Any]:
+    """Start the simulators a bench config names (the ``carts.bench`` plugin), or (None, None)."""
+    if run.bench_table is None:
+        return None, None
+    try:
+        bench_module = importlib.import_module(BENCH_PEERS_MODULE)
+    except ImportError as error:
+        raise LadderError(f"{run.source}: [bench] needs {BENCH_PEERS_MODULE!r}: {error}") from error
+    try:
+        return bench_module.start_bench(run.bench_table, run.config or {}, run.source)
+    except ValueError as error:
+        raise LadderError(str(error)) from None
+
+
+def _check_script(cart_class: type, script: Sequence[Any], source: str) -> None:
+    upper = {field.name: field for field in fields_of(cart_class) if field.kind is FieldKind.UPPER_IO}
+    for index, step in enumerate(script):
+        for name, value in step.set.items():
+            where = f"{source}: bench.script[{index}].set"
+            if name not in upper:
+                raise LadderError(f"{where}: {name}: not an upper_io field of {cart_class.__name__} "
+                                  f"(upper_io: {', '.join(upper) or 'none'})")
+            field = upper[name]
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                if (field.minimum is not None and value < field.minimum) or (
+                    field.maximum is not None and value > field.maximum
+                ):
+                    raise LadderError(f"{where}: {name}: {value!r} is outside [{field.minimum}, {field.maximum}]")
+
+
+def _run_script(host: CartHost, script: Sequence[Any], started: float, stop: threading.Event) -> None:
+    for step in script:
+        if stop.wait(max(0.0, started + step.at_s - time.monotonic())):
+            return
+        for name, value in step.set.items():
+            setattr(host.cart, name, value)
+        logger.info("bench script at %.1f s: %s", step.at_s,
+                    ", ".join(f"{name} = {value!r}" for name, value in step.set.items()))
+
+
+def _json_value(value: Any) -> Any:
+    if isinstance(value, enum.Enum):
+        return value.value
+    return str(value)
+
+
+def _write_summary(path: str, summary: dict[str, Any]) -> None:
+    with open(path, "w", encoding="utf-8") as file:
+        json.dump(summary, file, indent=2, default=_json_value)
+
+
 def _host_run(
-    target: str,
-    config: dict[str, Any] | None,
+    run: CartRun,
     duration: float | None,
     live: bool,
     interactive: bool,
     dashboard: tuple[str, int] | None = None,
+    summary_json: str | None = None,
 ) -> int:
-    cart_class = load_cart_class(target)
+    stop_requested = threading.Event()
+    previous_handlers: dict[int, Any] = {}
+
+    def request_stop(signum: int, _frame: Any) -> None:
+        logger.info("cart %s: %s received, stopping", run.cart_class.__name__, signal.Signals(signum).name)
+        stop_requested.set()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous_handlers[signum] = signal.signal(signum, request_stop)
+    peers = None
+    try:
+        try:
+            peers, bench_settings = _start_bench_peers(run)
+        except LadderError:
+            raise
+        except Exception as error:  # noqa: BLE001 - a bus or pty that cannot be had: say why, exit 1
+            logger.error("bench simulators could not start: %s", error)
+            return EXIT_FAILURE
+        script = bench_settings.script if bench_settings is not None else ()
+        config = peers.substitute(run.config or {}) if peers is not None else run.config
+        run.check_config(config)
+        _check_script(run.cart_class, script, run.source)
+        if peers is not None:
+            for name, where in peers.where.items():
+                logger.info("simulator %s runs in the %s", name, where)
+        return _run_host(run, config, script, duration, live, interactive, dashboard, summary_json,
+                         stop_requested, peers)
+    finally:
+        if peers is not None:
+            peers.stop()
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
+
+
+def _run_host(
+    run: CartRun,
+    config: dict[str, Any] | None,
+    script: Sequence[Any],
+    duration: float | None,
+    live: bool,
+    interactive: bool,
+    dashboard: tuple[str, int] | None,
+    summary_json: str | None,
+    stop_requested: threading.Event,
+    peers: Any,
+) -> int:
+    cart_class = run.cart_class
     host = CartHost(cart_class, config)
     toasts: list[str] = []
     host.toasts.subscribe(lambda toast: toasts.append(toast.describe()))
     server = None
-    if dashboard is not None:
-        from ladder.dashboard import start_dashboard
-
-        server = start_dashboard(host, dashboard)
-        print(f"dashboard: {server.url} (token for writes: {server.token})", flush=True)
 
     def show() -> None:
         view = [
-            f"cart {cart_class.__name__} ({target})",
+            f"cart {cart_class.__name__} ({run.target})" + (f" config {run.config_path}" if run.config_path else ""),
             console.loop_table(host.stats()),
             console.field_lines(host.cart),
         ]
@@ -119,37 +265,136 @@ def _host_run(
             sys.stdout.write(text + "\n\n")
         sys.stdout.flush()
 
+    exit_code = EXIT_OK
+    init_error: str | None = None
+    script_stop = threading.Event()
+    started = time.monotonic()
+    stopped = started
     try:
-        host.run(duration, on_second=show if live else None)
-    except CartInitError as error:
-        logger.error("%s", error)
-        return EXIT_FAILURE
+        try:
+            host.start()
+        except CartInitError as error:
+            logger.error("%s", error)
+            init_error = str(error)
+            exit_code = EXIT_FAILURE
+        else:
+            started = time.monotonic()
+            if dashboard is not None:
+                server = _start_dashboard(host, dashboard)
+            if script:
+                threading.Thread(target=_run_script, args=(host, script, started, script_stop),
+                                 name="bench-script", daemon=True).start()
+            deadline = None if duration is None else started + duration
+            while not stop_requested.is_set() and not host.wait(0):
+                wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
+                if wait <= 0:
+                    break
+                stop_requested.wait(wait)
+                if live and not stop_requested.is_set():
+                    show()
     finally:
+        script_stop.set()
+        fields = {}
+        if host.cart is not None:
+            fields = {field.name: getattr(host.cart, field.name) for field in fields_of(cart_class)}
+        stop_started = time.monotonic()
+        host.stop()
+        stopped = time.monotonic()
         if server is not None:
             server.stop()
     stats = host.stats()
     print(console.summary(stats), flush=True)
-    if stats and all(loop.state is LoopState.ENDED for loop in stats.values()):
-        return EXIT_FAILURE
-    return EXIT_OK
+    if stats and init_error is None and all(loop.state is LoopState.ENDED for loop in stats.values()):
+        exit_code = EXIT_FAILURE
+    if summary_json is not None:
+        diagnostics: Any = {}
+        try:
+            diagnostics = dict(host.cart.diagnostics()) if host.cart is not None else {}
+        except Exception as error:  # noqa: BLE001 - a summary must still be written
+            diagnostics = {"error": str(error)}
+        ran_s = max(1e-9, stop_started - started)
+        _write_summary(summary_json, {
+            "cart": cart_class.__name__,
+            "target": run.target,
+            "config": run.config_path,
+            "exit_code": exit_code,
+            "init_error": init_error,
+            "ran_s": ran_s,
+            "stop_s": stopped - stop_started,
+            "loops": {
+                name: {**loop.as_dict(), "mean_rate_hz": loop.ticks / ran_s}
+                for name, loop in stats.items()
+            },
+            "ended_loops": host.ended_loops,
+            "fields": fields,
+            "toasts": toasts,
+            "diagnostics": diagnostics,
+            "simulators": dict(peers.where) if peers is not None else {},
+        })
+    return exit_code
+
+
+def _start_dashboard(host: CartHost, address: tuple[str, int]) -> Any:
+    from ladder.dashboard import start_dashboard
+
+    try:
+        server = start_dashboard(host, address)
+    except NotImplementedError:
+        logger.warning("the web dashboard is not available in this build; running without it")
+        return None
+    except OSError as error:
+        logger.warning("could not serve the dashboard on %s:%d: %s; running without it", *address, error)
+        return None
+    print(f"dashboard: {server.url} (token for writes: {server.token})", flush=True)
+    return server
 
 
 def command_run(arguments: argparse.Namespace) -> int:
-    config = read_config(arguments.config)
+    run = CartRun(arguments.cart, arguments.config, bench=False)
     dashboard = parse_address(arguments.dashboard) if arguments.dashboard else None
-    return _host_run(arguments.cart, config, arguments.duration, arguments.status, False, dashboard)
+    return _host_run(run, arguments.duration, arguments.status, False, dashboard, arguments.summary_json)
 
 
 def command_bench(arguments: argparse.Namespace) -> int:
-    config = read_config(arguments.config)
+    run = CartRun(arguments.cart, arguments.config, bench=True)
     interactive = sys.stdout.isatty()
     dashboard = None if arguments.no_dashboard else parse_address(arguments.dashboard)
-    return _host_run(arguments.cart, config, arguments.duration, True, interactive, dashboard)
+    return _host_run(run, arguments.duration, True, interactive, dashboard, arguments.summary_json)
+
+
+def command_sim(arguments: argparse.Namespace) -> int:
+    module_name = SIMULATOR_MODULES[arguments.kind]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise LadderError(f"simulator {arguments.kind!r}: cannot import {module_name!r}: {error}") from error
+    rest = list(arguments.arguments)
+    if rest[:1] == ["--"]:
+        rest = rest[1:]
+    return int(module.main(rest) or 0)
+
+
+def _check_one_config(cart_class: type, target: str, path: str) -> None:
+    run = CartRun(target, path, bench=True)
+    run.check_config(run.config)
+    if run.bench_table is not None:
+        try:
+            bench_module = importlib.import_module(BENCH_PEERS_MODULE)
+            settings = bench_module.read_bench_settings(run.bench_table, run.source)
+        except ValueError as error:
+            raise LadderError(str(error)) from None
+        _check_script(run.cart_class, settings.script, run.source)
+        names = ", ".join(f"{s.kind} {s.name}" for s in settings.simulators) or "none"
+        print(f"config {path}: ok (bench simulators: {names})")
+    else:
+        print(f"config {path}: ok")
 
 
 def command_check(arguments: argparse.Namespace) -> int:
-    cart_class = load_cart_class(arguments.cart)
-    read_config(arguments.config)
+    base_class = load_cart_class(arguments.cart)
+    raw = read_config(arguments.config)
+    source = arguments.config or "config"
+    cart_class = apply_loop_overrides(base_class, (raw or {}).get("loops"), source)
     print(f"cart {cart_class.__module__}.{cart_class.__qualname__}")
     for loop_class, parameters in discover_loops(cart_class):
         print(
@@ -163,6 +408,12 @@ def command_check(arguments: argparse.Namespace) -> int:
         if field.minimum is not None or field.maximum is not None:
             limits = f" [{field.minimum}, {field.maximum}]"
         print(f"  {field.kind.value} {field.name} = {field.default!r}{limits} {field.unit}".rstrip())
+    if arguments.config is not None:
+        paths = [arguments.config]
+    else:
+        paths = [str(path) for path in packaged_configs(base_class).values()]
+    for path in paths:
+        _check_one_config(cart_class, arguments.cart, path)
     print("ok")
     return EXIT_OK
 
@@ -186,12 +437,19 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     run.add_argument("--status", action="store_true", help="print the loops' status every second")
     run.add_argument("--dashboard", metavar="HOST:PORT", help="serve the web dashboard (off by default)")
+    run.add_argument("--summary-json", metavar="FILE", help="write the run's closing summary as JSON")
     run.set_defaults(handler=command_run)
 
-    bench = commands.add_parser("bench", help="run a cart with a live status view")
-    bench.add_argument("cart", nargs="?", default=EXAMPLE_CART)
-    bench.add_argument("--config")
-    bench.add_argument("--duration", type=float, metavar="S")
+    bench = commands.add_parser(
+        "bench", help="run a cart against the simulated drives its bench config names, with a live view",
+    )
+    bench.add_argument(
+        "cart", nargs="?", default=DEFAULT_BENCH_CART,
+        help=f"short name, module:Class or path/file.py:Class (default {DEFAULT_BENCH_CART})",
+    )
+    bench.add_argument("--config", help="bench config (default: the cart's packaged <module>.bench.toml)")
+    bench.add_argument("--duration", type=float, metavar="S", help="stop after S seconds with a summary")
+    bench.add_argument("--summary-json", metavar="FILE", help="write the closing summary as JSON")
     bench.add_argument(
         "--dashboard", metavar="HOST:PORT", default="127.0.0.1:8765",
         help="where to serve the web dashboard (default 127.0.0.1:8765)",
@@ -199,10 +457,20 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-dashboard", action="store_true", help="do not serve the dashboard")
     bench.set_defaults(handler=command_bench)
 
-    check = commands.add_parser("check", help="load a cart and list its loops and fields")
+    check = commands.add_parser(
+        "check", help="load a cart, list its loops and fields, validate its config",
+    )
     check.add_argument("cart")
-    check.add_argument("--config")
+    check.add_argument("--config", help="config to validate (default: every config packaged with the cart)")
     check.set_defaults(handler=command_check)
+
+    sim = commands.add_parser(
+        "sim", help="run one simulated drive or battery standalone (for HIL against a controller)",
+        description="Runs the simulated peer's own command line; `ladder sim KIND --help` lists its options.",
+    )
+    sim.add_argument("kind", choices=sorted(SIMULATOR_MODULES))
+    sim.add_argument("arguments", nargs=argparse.REMAINDER, help="the simulator's options")
+    sim.set_defaults(handler=command_sim)
     return parser
 
 

@@ -1,14 +1,28 @@
-"""Finding a cart plugin from a command line: ``package.module:Class`` or ``path/file.py:Class``."""
+"""Finding a cart plugin from a command line: ``package.module:Class``, ``path/file.py:Class``, or
+a short name (``diff_drive``) for a module of the ``carts`` package.
+
+Also: the configs shipped beside a cart (``<package>/configs/<module>.<variant>.toml``) and the
+``[loops]`` table of a config, which overrides loop parameters where a deployment needs another
+interval than the cart declares.
+"""
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
 import sys
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
-from ladder.cart import CartDefinition
+from ladder.cart import CartDefinition, discover_loops
 from ladder.errors import LadderError
+from ladder.parameters import PARAMETERS_ATTRIBUTE, LoopParameters, use_ladder_logic
+
+#: The package whose modules can be named by their short name on the command line.
+SHORT_NAME_PACKAGE = "carts"
+#: Loop parameters a config's ``[loops.<Loop>]`` table may override.
+OVERRIDABLE_PARAMETERS = ("interval_ms", "resume_retry_delay", "timeout_interval", "overrun", "realtime")
 
 
 class PluginError(LadderError):
@@ -19,11 +33,12 @@ def load_cart_class(target: str) -> type[CartDefinition]:
     """Import ``target`` and return its CartDefinition subclass.
 
     ``target`` is ``module:Class``, ``path/to/file.py:Class``, or a module alone when it declares
-    exactly one cart.
+    exactly one cart; a bare name that is no importable module is looked up in ``carts``.
     """
     module_name, _, class_name = target.partition(":")
     if not module_name:
         raise PluginError(f"cart {target!r}: expected module:Class or path/file.py:Class")
+    module_name = _resolve_short_name(module_name)
     try:
         if module_name.endswith(".py") or "/" in module_name:
             path = Path(module_name)
@@ -68,3 +83,79 @@ def load_cart_class(target: str) -> type[CartDefinition]:
     if not isinstance(cart_class, type) or not issubclass(cart_class, CartDefinition):
         raise PluginError(f"cart {target!r}: {cart_class!r} is not a CartDefinition subclass")
     return cart_class
+
+
+def _resolve_short_name(module_name: str) -> str:
+    if "." in module_name or "/" in module_name or module_name.endswith(".py"):
+        return module_name
+    try:
+        if importlib.util.find_spec(module_name) is not None:
+            return module_name
+    except (ImportError, ValueError):
+        pass
+    candidate = f"{SHORT_NAME_PACKAGE}.{module_name}"
+    try:
+        if importlib.util.find_spec(candidate) is not None:
+            return candidate
+    except (ImportError, ValueError):
+        pass
+    return module_name
+
+
+def packaged_configs(cart_class: type) -> dict[str, Path]:
+    """The configs shipped beside a cart's module: variant ("bench", "real", ...) -> path."""
+    module = sys.modules.get(cart_class.__module__)
+    file = getattr(module, "__file__", None)
+    if file is None:
+        return {}
+    stem = Path(file).stem
+    folder = Path(file).parent / "configs"
+    return {
+        path.name[len(stem) + 1 : -len(".toml")]: path
+        for path in sorted(folder.glob(f"{stem}.*.toml"))
+    }
+
+
+def apply_loop_overrides(
+    cart_class: type[CartDefinition], overrides: Mapping[str, Any] | None, source: str
+) -> type[CartDefinition]:
+    """``cart_class``, or a subclass whose loops take the ``[loops]`` table's parameters.
+
+    ``overrides`` maps a loop's class name to parameters (``interval_ms``, ...). An unknown loop
+    or parameter, or a bad value, is a :class:`PluginError` naming ``source``, loop and value.
+    """
+    if not overrides:
+        return cart_class
+    if not isinstance(overrides, Mapping):
+        raise PluginError(f"{source}: loops: expected a table of [loops.<Loop>] tables, got {overrides!r}")
+    loops = {loop_class.__name__: (loop_class, parameters) for loop_class, parameters in discover_loops(cart_class)}
+    replaced: dict[str, Any] = {}
+    for loop_name, changes in overrides.items():
+        where = f"{source}: loops.{loop_name}"
+        if loop_name not in loops:
+            raise PluginError(f"{where}: cart {cart_class.__name__} has no loop {loop_name!r} "
+                              f"(loops: {', '.join(loops)})")
+        if not isinstance(changes, Mapping):
+            raise PluginError(f"{where}: expected a table of loop parameters, got {changes!r}")
+        unknown = sorted(set(changes) - set(OVERRIDABLE_PARAMETERS))
+        if unknown:
+            raise PluginError(f"{where}: {unknown[0]}: not an overridable loop parameter "
+                              f"(overridable: {', '.join(OVERRIDABLE_PARAMETERS)})")
+        loop_class, parameters = loops[loop_name]
+        arguments = {name: getattr(parameters, name) for name in LoopParameters.__dataclass_fields__}
+        arguments.update(changes)
+        attribute = next(
+            name for klass in cart_class.__mro__ for name, value in vars(klass).items() if value is loop_class
+        )
+        derived = type(loop_class.__name__, (loop_class,), {"__qualname__": loop_class.__qualname__,
+                                                            "__module__": loop_class.__module__})
+        try:
+            use_ladder_logic(**arguments)(derived)
+        except LadderError as error:
+            raise PluginError(f"{where}: {error}") from None
+        replaced[attribute] = derived
+    overridden = type(cart_class.__name__, (cart_class,), {
+        "__qualname__": cart_class.__qualname__, "__module__": cart_class.__module__, **replaced,
+    })
+    assert all(PARAMETERS_ATTRIBUTE in vars(loop) for loop in replaced.values())
+    return overridden

@@ -1,0 +1,540 @@
+"""The simulated peers a bench run starts, read from a config's ``[bench]`` table.
+
+A bench config is a cart's deployment config pointed at simulated drives, plus a ``[bench]``
+table saying which simulators to start and, optionally, a script of upper IO writes::
+
+    [bench]
+    simulators_in = "auto"        # "cart" (this process), "process" (one child process), "auto"
+
+    [[bench.simulator]]
+    kind = "canopen"              # CiA 402 drives and BMSs on a python-can bus
+    bus = { interface = "virtual", channel = "diff-drive-bench" }
+    drives = [1, 2]
+    bms = [10]
+
+    [[bench.simulator]]
+    kind = "modbus"               # a Modbus drive and/or BMS, TCP on loopback or RTU on a pty
+    name = "vfd"                  # its values are ${vfd.port} (TCP) or ${vfd.serial_port} (RTU)
+    drive_table = "traction"      # the cart table whose [traction.registers] map the drive uses
+
+    [[bench.simulator]]
+    kind = "serial"               # an ODrive-style ASCII controller on a pty pair
+    name = "odrive"               # its value is ${odrive.port}: the path the driver opens
+
+    [[bench.script]]
+    at_s = 1.0                    # seconds after the loops started
+    set = { linear_velocity_cmd = 0.5 }
+
+Strings of the form ``${NAME.KEY}`` anywhere in the cart's tables are replaced with what the
+simulators report once started (a whole-string placeholder takes the value's own type, so
+``port = "${vfd.port}"`` becomes an integer).
+
+``auto`` runs the simulators in a child process wherever the bus allows it (Modbus, serial, CAN
+on SocketCAN or udp_multicast), so their Python work does not compete with the cart's loops for
+the GIL; a ``virtual`` CAN bus exists inside one process only, so its simulators run in the
+cart's process. ``python -m carts.bench peers --config FILE`` (or ``--spec JSON``, as the bench
+starts it) runs them in a process of their own; with ``--trace`` it prints one
+``event`` line per change of a simulated drive's enable state or command (used by the tests to
+watch a cart from the drive's side).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from drivers.base import DriverError
+from drivers.canbus import CanBusSettings
+from drivers.config import ConfigError, settings_from_mapping
+
+logger = logging.getLogger("ladder.carts.bench")
+
+READY_TIMEOUT_S = 20.0
+_PLACEHOLDER = re.compile(r"\$\{([A-Za-z0-9_-]+)\.([A-Za-z0-9_]+)\}")
+
+
+@dataclass(frozen=True)
+class CanOpenSimulatorSettings:
+    """Simulated CANopen nodes on one bus."""
+
+    kind: Literal["canopen"]
+    name: str = "canopen"
+    bus: dict[str, Any] = field(default_factory=lambda: {"interface": "virtual", "channel": "ladder-bench"})
+    drives: list[int] = field(default_factory=list)
+    bms: list[int] = field(default_factory=list)
+    bms_state_of_charge: float = 90.0
+    bms_time_scale: float = 1.0  # > 1 discharges the pack faster than real time
+
+    def validate(self) -> None:
+        if not self.drives and not self.bms:
+            raise ValueError("give at least one node id in drives or bms")
+        for node_id in [*self.drives, *self.bms]:
+            if not 1 <= node_id <= 127:
+                raise ValueError(f"node id must be 1..127, got {node_id}")
+
+    @property
+    def needs_cart_process(self) -> bool:
+        return self.bus.get("interface") == "virtual"
+
+
+@dataclass(frozen=True)
+class ModbusSimulatorSettings:
+    """A simulated Modbus drive and/or BMS behind one server."""
+
+    kind: Literal["modbus"]
+    name: str = "modbus"
+    transport: Literal["tcp", "rtu"] = "tcp"
+    host: str = "127.0.0.1"
+    port: int = 0  # 0: any free port, reported as ${NAME.port}
+    baudrate: int = 115200
+    drive_id: int | None = 1
+    bms_id: int | None = None
+    drive_table: str | None = None  # the cart table whose "registers" the simulated drive uses
+    bms_table: str | None = None
+    acceleration_rpm_s: float = 3000.0
+    bms_state_of_charge: float = 90.0
+    bms_time_scale: float = 1.0
+
+    def validate(self) -> None:
+        if self.drive_id is None and self.bms_id is None:
+            raise ValueError("give drive_id, bms_id or both")
+
+    needs_cart_process = False
+
+
+@dataclass(frozen=True)
+class SerialSimulatorSettings:
+    """A simulated ODrive-style controller on a pty pair."""
+
+    kind: Literal["serial"]
+    name: str = "serial"
+    baudrate: int = 115200
+    acceleration_rpm_s: float = 3000.0
+
+    needs_cart_process = False
+
+
+SIMULATOR_KINDS: dict[str, type] = {
+    "canopen": CanOpenSimulatorSettings,
+    "modbus": ModbusSimulatorSettings,
+    "serial": SerialSimulatorSettings,
+}
+SimulatorSettings = CanOpenSimulatorSettings | ModbusSimulatorSettings | SerialSimulatorSettings
+
+
+@dataclass(frozen=True)
+class ScriptStep:
+    """Upper IO values written at ``at_s`` seconds after the loops started."""
+
+    at_s: float
+    set: dict[str, Any]
+
+    def validate(self) -> None:
+        if self.at_s < 0:
+            raise ValueError(f"at_s: must be 0 or more, got {self.at_s}")
+
+
+@dataclass(frozen=True)
+class _BenchTable:
+    simulators_in: Literal["auto", "cart", "process"] = "auto"
+    simulator: list[dict[str, Any]] = field(default_factory=list)
+    script: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """A parsed ``[bench]`` table."""
+
+    simulators_in: str
+    simulators: tuple[SimulatorSettings, ...]
+    script: tuple[ScriptStep, ...]
+
+
+def read_bench_settings(table: Mapping[str, Any] | None, source: str) -> BenchSettings:
+    """Parse a ``[bench]`` table; errors name ``source``, the entry and the key."""
+    raw = settings_from_mapping(_BenchTable, table, f"{source}: bench")
+    simulators = []
+    for index, entry in enumerate(raw.simulator):
+        where = f"{source}: bench.simulator[{index}]"
+        if not isinstance(entry, Mapping):
+            raise ConfigError(where, None, f"expected a table, got {entry!r}")
+        kind = entry.get("kind")
+        settings_type = SIMULATOR_KINDS.get(kind)  # type: ignore[arg-type]
+        if settings_type is None:
+            raise ConfigError(where, "kind", f"unknown simulator {kind!r} (known: {', '.join(SIMULATOR_KINDS)})")
+        simulator = settings_from_mapping(settings_type, entry, where)
+        if isinstance(simulator, CanOpenSimulatorSettings):
+            CanBusSettings.from_mapping(simulator.bus, f"{where}.bus")
+        simulators.append(simulator)
+    names = [simulator.name for simulator in simulators]
+    for name in names:
+        if names.count(name) > 1:
+            raise ConfigError(f"{source}: bench.simulator", "name", f"two simulators are named {name!r}")
+    script = tuple(
+        settings_from_mapping(ScriptStep, step, f"{source}: bench.script[{index}]")
+        for index, step in enumerate(raw.script)
+    )
+    return BenchSettings(raw.simulators_in, tuple(simulators), tuple(sorted(script, key=lambda s: s.at_s)))
+
+
+def substitute(value: Any, values: Mapping[str, Mapping[str, Any]], where: str = "config") -> Any:
+    """``value`` with every ``${NAME.KEY}`` replaced from ``values`` (tables and lists too)."""
+    if isinstance(value, Mapping):
+        return {key: substitute(item, values, f"{where}.{key}") for key, item in value.items()}
+    if isinstance(value, list):
+        return [substitute(item, values, f"{where}[{index}]") for index, item in enumerate(value)]
+    if not isinstance(value, str) or "${" not in value:
+        return value
+
+    def lookup(match: re.Match[str]) -> Any:
+        name, key = match.groups()
+        if name not in values or key not in values[name]:
+            known = ", ".join(f"${{{n}.{k}}}" for n, keys in values.items() for k in keys) or "none"
+            raise ConfigError(where, None, f"{match.group(0)} names no simulator value (known: {known})")
+        return values[name][key]
+
+    whole = _PLACEHOLDER.fullmatch(value)
+    if whole:
+        return lookup(whole)
+    return _PLACEHOLDER.sub(lambda match: str(lookup(match)), value)
+
+
+# --- the simulators themselves -----------------------------------------------------------------
+
+
+class _Started:
+    """One running simulator: what the cart needs to reach it, how to stop it, how to watch it."""
+
+    def __init__(self, name: str, values: dict[str, Any], stop: Any, watch: Any = None) -> None:
+        self.name = name
+        self.values = values
+        self.stop = stop
+        self.watch = watch  # () -> {drive name: (enabled, command)} for tracing
+
+
+def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
+    from drivers.canbus import open_can_bus
+    from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive, Simulation
+
+    bus = CanBusSettings.from_mapping(settings.bus, f"simulator {settings.name}: bus")
+    simulation = Simulation(open_can_bus(bus)).start()
+    drives = []
+    try:
+        for node_id in settings.drives:
+            drives.append(simulation.add(SimulatedCia402Drive(node_id)))
+        for node_id in settings.bms:
+            simulation.add(SimulatedBms(node_id, state_of_charge=settings.bms_state_of_charge,
+                                        time_scale=settings.bms_time_scale))
+    except BaseException:
+        simulation.stop()
+        raise
+
+    def watch() -> dict[str, tuple[bool, float]]:
+        return {
+            f"{settings.name}:drive{drive.node_id}": (
+                drive.cia402_state.name == "OPERATION_ENABLED", float(drive.target_velocity))
+            for drive in drives
+        }
+
+    return _Started(settings.name, {"channel": bus.channel, "interface": bus.interface}, simulation.stop, watch)
+
+
+def _register_map(cart_config: Mapping[str, Any], table: str | None, map_type: type, where: str) -> Any:
+    if table is None:
+        return None
+    if table not in cart_config or not isinstance(cart_config[table], Mapping):
+        raise ConfigError(where, None, f"names cart table [{table}], which the config does not have")
+    return settings_from_mapping(map_type, cart_config[table].get("registers"), f"{where}: {table}.registers")
+
+
+def _start_modbus(settings: ModbusSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
+    from drivers.modbus.registers import BatteryRegisterMap, DriveRegisterMap
+    from drivers.modbus.sim import DriveDynamics, SimulatedBattery, SimulatedDrive, SimulatedModbusServer
+
+    where = f"simulator {settings.name}"
+    peers: list[Any] = []
+    drive = None
+    if settings.drive_id is not None:
+        drive = SimulatedDrive(
+            registers=_register_map(cart_config, settings.drive_table, DriveRegisterMap, where),
+            dynamics=DriveDynamics(acceleration_rpm_s=settings.acceleration_rpm_s),
+            device_id=settings.drive_id,
+        )
+        peers.append(drive)
+    if settings.bms_id is not None:
+        peers.append(SimulatedBattery(
+            registers=_register_map(cart_config, settings.bms_table, BatteryRegisterMap, where),
+            device_id=settings.bms_id, state_of_charge=settings.bms_state_of_charge,
+            time_scale=settings.bms_time_scale,
+        ))
+    pair = None
+    if settings.transport == "tcp":
+        server = SimulatedModbusServer(peers, tcp=(settings.host, settings.port)).start()
+        values: dict[str, Any] = {"host": settings.host, "port": server.port}
+    else:
+        from drivers.serial.ptypair import PtyPair
+
+        pair = PtyPair(workdir, settings.name).start()
+        server = SimulatedModbusServer(peers, rtu_port=pair.device_end, baudrate=settings.baudrate).start()
+        values = {"serial_port": pair.driver_end}
+
+    def stop() -> None:
+        server.stop()
+        if pair is not None:
+            pair.stop()
+
+    def watch() -> dict[str, tuple[bool, float]]:
+        if drive is None:
+            return {}
+        return {f"{settings.name}:drive": (drive.enabled, float(drive.setpoint_rpm))}
+
+    return _Started(settings.name, values, stop, watch)
+
+
+def _start_serial(settings: SerialSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
+    from drivers.serial.ptypair import PtyPair
+    from drivers.serial.protocol import AXIS_CLOSED_LOOP
+    from drivers.serial.sim import SimulatedSerialDrive
+
+    pair = PtyPair(workdir, settings.name).start()
+    try:
+        simulator = SimulatedSerialDrive(pair.device_end, settings.baudrate, settings.acceleration_rpm_s).start()
+    except BaseException:
+        pair.stop()
+        raise
+
+    def stop() -> None:
+        simulator.stop()
+        pair.stop()
+
+    def watch() -> dict[str, tuple[bool, float]]:
+        with simulator.lock:
+            return {
+                f"{settings.name}:axis{motor}": (
+                    simulator.axis_state[motor] == AXIS_CLOSED_LOOP,
+                    round(simulator.command_turns_s[motor] * 60.0, 3),  # rpm
+                )
+                for motor in (0, 1)
+            }
+
+    return _Started(settings.name, {"port": pair.driver_end}, stop, watch)
+
+
+_STARTERS = {"canopen": _start_canopen, "modbus": _start_modbus, "serial": _start_serial}
+
+
+def _start_all(simulators: Sequence[SimulatorSettings], workdir: str, cart_config: Mapping[str, Any]) -> list[_Started]:
+    started: list[_Started] = []
+    try:
+        for simulator in simulators:
+            started.append(_STARTERS[simulator.kind](simulator, workdir, cart_config))  # type: ignore[arg-type]
+    except BaseException:
+        for running in reversed(started):
+            running.stop()
+        raise
+    return started
+
+
+class BenchPeers:
+    """The simulators of one bench run, in this process or a child process."""
+
+    def __init__(self, settings: BenchSettings, cart_config: Mapping[str, Any], source: str) -> None:
+        self.settings = settings
+        self.cart_config = dict(cart_config)
+        self.source = source
+        self.values: dict[str, dict[str, Any]] = {}
+        self.where: dict[str, str] = {}  # simulator name -> "cart process" / "child process <pid>"
+        self._workdir = tempfile.TemporaryDirectory(prefix="ladder-bench-")
+        self._local: list[_Started] = []
+        self._child: subprocess.Popen[str] | None = None
+
+    def start(self) -> BenchPeers:
+        """Start every simulator; returns once all of them are serving."""
+        mode = self.settings.simulators_in
+        local = [s for s in self.settings.simulators if mode == "cart" or s.needs_cart_process]
+        remote = [s for s in self.settings.simulators if s not in local]
+        if mode == "process":
+            for simulator in local:
+                logger.warning(
+                    "simulator %s runs in the cart's process: its bus %s exists in one process only",
+                    simulator.name, getattr(simulator, "bus", {}).get("interface"),
+                )
+        try:
+            if remote:
+                self._start_child(remote)
+            self._local = _start_all(local, self._workdir.name, self.cart_config)
+        except BaseException:
+            self.stop()
+            raise
+        for started in self._local:
+            self.values[started.name] = started.values
+            self.where[started.name] = "cart process"
+        return self
+
+    def _start_child(self, simulators: Sequence[SimulatorSettings]) -> None:
+        spec = json.dumps({
+            "simulators": [asdict(simulator) for simulator in simulators],
+            "workdir": self._workdir.name,
+            "cart_config": self.cart_config,
+        })
+        child = subprocess.Popen(
+            [sys.executable, "-m", "carts.bench", "peers", "--spec", spec, "--until-stdin-closes"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self._child = child
+        assert child.stdout is not None
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DriverError(f"bench simulators did not get ready within {READY_TIMEOUT_S:.0f} s")
+            readable, _, _ = select.select([child.stdout], [], [], remaining)
+            if not readable:
+                continue
+            line = child.stdout.readline()
+            if not line:
+                raise DriverError(
+                    f"bench simulators exited with code {child.wait()} before getting ready "
+                    "(their error is above)"
+                )
+            if line.startswith("ready "):
+                self.values.update(json.loads(line[len("ready "):]))
+                break
+        for simulator in simulators:
+            self.where[simulator.name] = f"child process {child.pid}"
+        threading.Thread(target=self._drain, args=(child,), name="bench-peers-output", daemon=True).start()
+
+    @staticmethod
+    def _drain(child: subprocess.Popen[str]) -> None:
+        assert child.stdout is not None
+        for line in child.stdout:
+            logger.debug("simulators: %s", line.rstrip())
+
+    def substitute(self, cart_config: Mapping[str, Any]) -> dict[str, Any]:
+        """The cart's config with the simulators' ``${NAME.KEY}`` values filled in."""
+        return substitute(dict(cart_config), self.values, self.source)
+
+    def stop(self) -> None:
+        """Stop every simulator; idempotent."""
+        for started in reversed(self._local):
+            try:
+                started.stop()
+            except Exception:  # noqa: BLE001 - stop the others too
+                logger.exception("stopping simulator %s", started.name)
+        self._local = []
+        child, self._child = self._child, None
+        if child is not None:
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+                try:
+                    child.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait(5.0)
+            if child.stdin is not None:
+                child.stdin.close()
+        self._workdir.cleanup()
+
+    def __enter__(self) -> BenchPeers:
+        return self.start()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+
+def start_bench(table: Mapping[str, Any], cart_config: Mapping[str, Any], source: str) -> tuple[BenchPeers, BenchSettings]:
+    """Parse ``[bench]`` and start its simulators (the ``ladder bench`` entry point)."""
+    settings = read_bench_settings(table, source)
+    return BenchPeers(settings, cart_config, source).start(), settings
+
+
+# --- the child process ---------------------------------------------------------------------------
+
+
+def _trace(started: Sequence[_Started], stop: threading.Event) -> None:
+    last: dict[str, tuple[bool, float]] = {}
+    while not stop.wait(0.002):
+        for running in started:
+            if running.watch is None:
+                continue
+            for name, value in running.watch().items():
+                if last.get(name) != value:
+                    last[name] = value
+                    print(f"event {time.monotonic():.6f} {name} enabled={int(value[0])} command={value[1]:g}",
+                          flush=True)
+
+
+def _parse_spec_simulator(entry: Mapping[str, Any]) -> SimulatorSettings:
+    return settings_from_mapping(SIMULATOR_KINDS[entry["kind"]], entry, "simulator spec")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m carts.bench peers (--spec JSON | --config FILE) [--trace]``: run simulators
+    until SIGTERM or the end of stdin."""
+    parser = argparse.ArgumentParser(prog="python -m carts.bench", description="bench simulators in a process")
+    commands = parser.add_subparsers(dest="command", required=True)
+    peers = commands.add_parser("peers", help="run simulators from a JSON spec (made by BenchPeers)")
+    given = peers.add_mutually_exclusive_group(required=True)
+    given.add_argument("--spec", help="JSON: simulators, workdir, cart_config (made by BenchPeers)")
+    given.add_argument("--config", help="a bench config: start every simulator its [bench] names")
+    peers.add_argument("--trace", action="store_true", help="print an event line per drive change")
+    peers.add_argument("--until-stdin-closes", action="store_true",
+                       help="also stop when stdin reaches its end (the parent closed it or died)")
+    arguments = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="simulators %(name)s: %(message)s")
+    if arguments.config:
+        import tomllib
+
+        with open(arguments.config, "rb") as file:
+            config = tomllib.load(file)
+        bench = read_bench_settings(config.get("bench"), arguments.config)
+        spec = {"simulators": [asdict(s) for s in bench.simulators], "cart_config": config}
+    else:
+        spec = json.loads(arguments.spec)
+    simulators = [_parse_spec_simulator(entry) for entry in spec["simulators"]]
+    done = threading.Event()
+    for signal_number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signal_number, lambda *_: done.set())
+    workdir = spec.get("workdir") or tempfile.mkdtemp(prefix="ladder-peers-")
+    try:
+        started = _start_all(simulators, workdir, spec.get("cart_config", {}))
+    except (DriverError, OSError, RuntimeError, TimeoutError) as error:
+        print(f"simulators: could not start: {error}", file=sys.stderr, flush=True)
+        return 1
+    print("ready " + json.dumps({s.name: s.values for s in started}), flush=True)
+    tracer = None
+    if arguments.trace:
+        tracer = threading.Thread(target=_trace, args=(started, done), name="trace", daemon=True)
+        tracer.start()
+
+    def parent_gone() -> None:
+        sys.stdin.read()  # returns at EOF: the parent closed our stdin or died
+        done.set()
+
+    if arguments.until_stdin_closes:
+        threading.Thread(target=parent_gone, name="stdin-watch", daemon=True).start()
+    done.wait()
+    if tracer is not None:
+        tracer.join(1.0)
+    for running in reversed(started):
+        running.stop()
+    print("stopped", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

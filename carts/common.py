@@ -1,0 +1,83 @@
+"""Small pieces the reference carts share: ramps, speed conversions, a safe shutdown."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+from drivers.base import Battery, Drive, DriveState
+
+logger = logging.getLogger("ladder.carts")
+
+#: Drive states in which the drive is not doing what the cart asks.
+LOST_STATES = (DriveState.OFFLINE, DriveState.FAULT)
+
+
+def ramp(current: float, target: float, max_step: float) -> float:
+    """``current`` moved toward ``target`` by at most ``max_step`` (an acceleration limit)."""
+    return current + max(-max_step, min(max_step, target - current))
+
+
+def clamp(value: float, limit: float) -> float:
+    """``value`` limited to ``[-limit, limit]``."""
+    return max(-limit, min(limit, value))
+
+
+def wheel_mps_to_motor_rpm(speed_mps: float, wheel_radius_m: float, gear_ratio: float) -> float:
+    """Motor shaft rpm for a wheel rim speed, through the gearbox."""
+    return speed_mps / (2.0 * math.pi * wheel_radius_m) * 60.0 * gear_ratio
+
+
+def motor_rpm_to_wheel_mps(rpm: float, wheel_radius_m: float, gear_ratio: float) -> float:
+    """Wheel rim speed for a motor shaft rpm, through the gearbox."""
+    return rpm / gear_ratio / 60.0 * 2.0 * math.pi * wheel_radius_m
+
+
+def stop_and_close(
+    drives: Sequence[Drive | None],
+    batteries: Iterable[Battery | None] = (),
+    links: Iterable[Any] = (),
+    who: str = "cart",
+) -> None:
+    """Command every drive to zero and disabled, close drives, then batteries, then links.
+
+    Each driver's ``close()`` is bounded in time by the driver; a failure of one device is
+    logged and the others are still closed. ``None`` entries (devices never created because
+    ``init()`` failed early) are skipped, so this is safe on a half-initialised cart.
+    """
+    started = time.monotonic()
+    for drive in drives:
+        if drive is None:
+            continue
+        try:
+            drive.set_velocity(0.0)
+            drive.disable()
+        except Exception:  # noqa: BLE001 - keep going: the next drive must still be stopped
+            logger.exception("%s: could not command %s to zero", who, getattr(drive, "name", drive))
+    for device in [*drives, *batteries, *links]:
+        if device is None:
+            continue
+        try:
+            device.close()
+        except Exception:  # noqa: BLE001 - the remaining devices must still be closed
+            logger.exception("%s: closing %s failed", who, getattr(device, "name", device))
+    logger.info("%s: drives stopped and links closed in %.2f s", who, time.monotonic() - started)
+
+
+def drive_diagnostics(drive: Drive) -> dict[str, Any]:
+    """A drive's diagnostics with its ``state`` always present."""
+    values = dict(drive.diagnostics())
+    values.setdefault("state", drive.state.value)
+    return values
+
+
+def battery_diagnostics(battery: Battery) -> dict[str, Any]:
+    """A battery's diagnostics with a ``state`` (online / offline) and its measurements."""
+    values = dict(battery.diagnostics())
+    values.setdefault("state", "online" if battery.online else "offline")
+    values.setdefault("state_of_charge", battery.state_of_charge)
+    values.setdefault("voltage", battery.voltage)
+    return values
