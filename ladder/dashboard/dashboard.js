@@ -13,6 +13,7 @@ const page = {
   history: new Map(),     // numeric field name -> [[time, value], ...]
   plotGroups: [],         // [{unit, names, canvas}]
   toasts: new Map(),      // text|loop -> element
+  writing: new Set(),     // fields with a write in flight: their checkboxes are left alone
   reconnectDelay: 500,
 };
 
@@ -39,6 +40,12 @@ function formatNumber(value, digits = 3) {
   if (typeof value !== "number") return String(value);
   if (Number.isInteger(value)) return String(value);
   return value.toFixed(digits);
+}
+
+function formatField(name, value) {
+  const field = page.fields.get(name);
+  if (field && field.type === "float" && typeof value === "number") return value.toFixed(3);
+  return formatNumber(value);
 }
 
 function isPlotted(field) { return field.type === "float" || field.type === "int"; }
@@ -160,9 +167,9 @@ function showSample(sample) {
   for (const [name, value] of Object.entries(sample.fields)) {
     const row = $(`tr[data-field="${CSS.escape(name)}"]`);
     if (!row) continue;
-    $(".value", row).textContent = formatNumber(value);
+    $(".value", row).textContent = formatField(name, value);
     const box = $('input[type=checkbox]', row);
-    if (box && document.activeElement !== box) box.checked = Boolean(value);
+    if (box && !page.writing.has(name)) box.checked = Boolean(value);
     const history = page.history.get(name);
     if (history && typeof value === "number") {
       history.push([sample.time, value]);
@@ -202,16 +209,19 @@ function drawPlot(group, now) {
   const context = canvas.getContext("2d");
   context.setTransform(ratio, 0, 0, ratio, 0, 0);
   context.clearRect(0, 0, width, height);
-  let low = Infinity, high = -Infinity;
+  let low = Infinity, high = -Infinity, oldest = now;
   for (const name of group.names) {
-    for (const [, value] of page.history.get(name)) { low = Math.min(low, value); high = Math.max(high, value); }
+    for (const [time, value] of page.history.get(name)) {
+      low = Math.min(low, value); high = Math.max(high, value); oldest = Math.min(oldest, time);
+    }
   }
+  const span = Math.min(PLOT_SECONDS, Math.max(10, Math.ceil(now - oldest)));
   if (low === Infinity) return;
   if (high - low < 1e-9) { low -= 0.5; high += 0.5; }
   const pad = (high - low) * 0.08;
   low -= pad; high += pad;
   const left = 48, right = 6, top = 6, bottom = 16;
-  const x = (time) => left + ((time - (now - PLOT_SECONDS)) / PLOT_SECONDS) * (width - left - right);
+  const x = (time) => left + ((time - (now - span)) / span) * (width - left - right);
   const y = (value) => top + (1 - (value - low) / (high - low)) * (height - top - bottom);
   context.strokeStyle = "#dde1e6";
   context.fillStyle = "#6a7380";
@@ -221,7 +231,7 @@ function drawPlot(group, now) {
     context.beginPath(); context.moveTo(left, y(value)); context.lineTo(width - right, y(value)); context.stroke();
     context.fillText(formatNumber(value, 2), 2, y(value) + 4);
   }
-  context.fillText(`-${PLOT_SECONDS} s`, left, height - 3);
+  context.fillText(`-${span} s`, left, height - 3);
   context.fillText("now", width - right - 22, height - 3);
   group.names.forEach((name, index) => {
     const points = page.history.get(name);
@@ -287,6 +297,7 @@ async function writeField(name, value) {
   const headers = { "Content-Type": "application/json" };
   if (token()) headers["X-Ladder-Token"] = token();
   let reply, body;
+  page.writing.add(name);
   try {
     reply = await fetch(`/api/fields/${encodeURIComponent(name)}`, {
       method: "POST", headers, body: JSON.stringify({ value }),
@@ -296,9 +307,11 @@ async function writeField(name, value) {
     message.textContent = `${name}: not sent (${error})`;
     message.className = "refused";
     return;
+  } finally {
+    page.writing.delete(name);
   }
   if (reply.ok) {
-    message.textContent = `${name} set to ${formatNumber(body.value)} (was ${formatNumber(body.previous)})`;
+    message.textContent = `${name} set to ${formatField(name, body.value)} (was ${formatField(name, body.previous)})`;
     message.className = "ok";
   } else {
     message.textContent = `refused: ${body.error}`;
