@@ -190,6 +190,23 @@ def read_bench_settings(table: Mapping[str, Any] | None, source: str) -> BenchSe
     return BenchSettings(raw.simulators_in, tuple(simulators), tuple(sorted(script, key=lambda s: s.at_s)))
 
 
+def expected_values(settings: BenchSettings) -> dict[str, dict[str, Any]]:
+    """Stand-ins for what the simulators will report, to check a bench config without them."""
+    values: dict[str, dict[str, Any]] = {}
+    for simulator in settings.simulators:
+        if isinstance(simulator, CanOpenSimulatorSettings):
+            values[simulator.name] = {"interface": simulator.bus.get("interface"),
+                                      "channel": simulator.bus.get("channel")}
+        elif isinstance(simulator, ModbusSimulatorSettings):
+            if simulator.transport == "tcp":
+                values[simulator.name] = {"host": simulator.host, "port": simulator.port or 1502}
+            else:
+                values[simulator.name] = {"serial_port": f"/tmp/ladder-bench/{simulator.name}-driver"}
+        else:
+            values[simulator.name] = {"port": f"/tmp/ladder-bench/{simulator.name}-driver"}
+    return values
+
+
 def substitute(value: Any, values: Mapping[str, Mapping[str, Any]], where: str = "config") -> Any:
     """``value`` with every ``${NAME.KEY}`` replaced from ``values`` (tables and lists too)."""
     if isinstance(value, Mapping):

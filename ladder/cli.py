@@ -376,18 +376,21 @@ def command_sim(arguments: argparse.Namespace) -> int:
 
 def _check_one_config(cart_class: type, target: str, path: str) -> None:
     run = CartRun(target, path, bench=True)
-    run.check_config(run.config)
-    if run.bench_table is not None:
+    if run.bench_table is None:
+        run.check_config(run.config)
+        print(f"config {path}: ok")
+    else:
         try:
             bench_module = importlib.import_module(BENCH_PEERS_MODULE)
             settings = bench_module.read_bench_settings(run.bench_table, run.source)
+            stand_ins = bench_module.expected_values(settings)
+            config = bench_module.substitute(run.config or {}, stand_ins, run.source)
         except ValueError as error:
             raise LadderError(str(error)) from None
+        run.check_config(config)
         _check_script(run.cart_class, settings.script, run.source)
         names = ", ".join(f"{s.kind} {s.name}" for s in settings.simulators) or "none"
         print(f"config {path}: ok (bench simulators: {names})")
-    else:
-        print(f"config {path}: ok")
 
 
 def command_check(arguments: argparse.Namespace) -> int:
