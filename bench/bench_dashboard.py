@@ -107,6 +107,7 @@ def measure(duration_s: float, pages: int | None) -> dict[str, float | str]:
         "op_p99": control.duration.p99_ms,
         "overruns": control.overruns,
         "messages": counts.get("messages", 0),
+        "bytes_per_message": counts.get("bytes", 0) / max(1, counts.get("messages", 0)),
         "scrapes": counts.get("scrapes", 0),
     }
 
@@ -124,10 +125,11 @@ def main() -> None:
     print(f"example cart, Control loop every 20 ms, {arguments.duration:g} s per phase", flush=True)
     rows = [measure(arguments.duration, None), measure(arguments.duration, arguments.pages)]
     print(f"{'phase':<18}{'ticks':>7}{'late p50':>10}{'p99':>8}{'max ms':>8}{'op p99':>8}"
-          f"{'overruns':>9}{'ws msgs':>9}{'scrapes':>8}")
+          f"{'overruns':>9}{'ws msgs':>9}{'B/msg':>7}{'scrapes':>8}")
     for row in rows:
         print(f"{row['phase']:<18}{row['ticks']:>7}{row['p50']:>10.3f}{row['p99']:>8.3f}{row['max']:>8.3f}"
-              f"{row['op_p99']:>8.3f}{row['overruns']:>9}{row['messages']:>9}{row['scrapes']:>8}")
+              f"{row['op_p99']:>8.3f}{row['overruns']:>9}{row['messages']:>9}{row['bytes_per_message']:>7.0f}"
+              f"{row['scrapes']:>8}")
     closed, opened = rows
     print(f"p99 lateness open - closed: {opened['p99'] - closed['p99']:+.3f} ms")
 

@@ -42,8 +42,11 @@ _STATIC = {
 _SEND_TIMEOUT_S = 5.0
 
 
-class DashboardError(LadderError):
-    """The dashboard could not start (the message names the address and the cause)."""
+class DashboardError(LadderError, OSError):
+    """The dashboard could not start (the message names the address and the cause).
+
+    An ``OSError`` too, since most causes are the socket's (a busy port, an address not here).
+    """
 
 
 def _encode(message: dict[str, Any]) -> str:
@@ -57,12 +60,13 @@ def format_address(host: str, port: int) -> str:
 class _Page:
     """One connected page and whether a send to it is still in flight."""
 
-    __slots__ = ("socket", "sending", "skipped")
+    __slots__ = ("socket", "sending", "skipped", "send_lock")
 
     def __init__(self, socket: web.WebSocketResponse) -> None:
         self.socket = socket
         self.sending = False
         self.skipped = 0
+        self.send_lock = asyncio.Lock()  # samples and toasts go out whole, one after the other
 
 
 class DashboardServer:
@@ -95,7 +99,7 @@ class DashboardServer:
         self.toast_counter = ToastCounter()
         self._pages: set[_Page] = set()
         self._registry = make_registry(
-            HostCollector(host, self.toast_counter, DiagnosticsReader(), self._pages)
+            HostCollector(host, self.toast_counter, self._diagnostics, self._pages)
         )
         self._static = {
             route: (resources.files("ladder.dashboard").joinpath(name).read_bytes(), kind)
@@ -240,6 +244,7 @@ class DashboardServer:
         page = _Page(socket)
         await socket.send_str(_encode(self._hello()))
         self._pages.add(page)
+        logger.info("dashboard: page connected from %s (%d connected)", request.remote, len(self._pages))
         if self._sampler is None or self._sampler.done():
             self._sampler = asyncio.get_running_loop().create_task(self._sample_while_watched())
         try:
@@ -247,6 +252,7 @@ class DashboardServer:
                 pass  # the page only listens; writes come as POST requests
         finally:
             self._pages.discard(page)
+            logger.info("dashboard: page from %s left (%d connected)", request.remote, len(self._pages))
         return socket
 
     async def _sample_while_watched(self) -> None:
@@ -276,7 +282,8 @@ class DashboardServer:
 
     async def _send(self, page: _Page, text: str) -> None:
         try:
-            await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
+            async with page.send_lock:
+                await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
         except (ConnectionError, RuntimeError, asyncio.TimeoutError) as error:
             logger.info("dashboard: dropping a page that stopped receiving (%s)", type(error).__name__)
             self._pages.discard(page)
@@ -302,7 +309,8 @@ class DashboardServer:
 
     async def _send_toast(self, page: _Page, text: str) -> None:
         try:
-            await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
+            async with page.send_lock:
+                await asyncio.wait_for(page.socket.send_str(text), _SEND_TIMEOUT_S)
         except (ConnectionError, RuntimeError, asyncio.TimeoutError):
             self._pages.discard(page)
 

@@ -11,7 +11,9 @@ from prometheus_client.parser import text_string_to_metric_families
 from ladder import CartHost
 from ladder.dashboard import start_dashboard
 from ladder.stats import HISTOGRAM_BOUNDS_S, LoopState
+from ladder.dashboard.metrics import ToastCounter
 from ladder.testing import SteppedHost
+from ladder.toasts import Toasts
 
 
 
@@ -141,3 +143,20 @@ def test_metrics_still_served_when_diagnostics_raise(cart_class: type, caplog, h
     assert not first["ladder_device_state"]["samples"]
     warnings = [record for record in caplog.records if "drive did not answer" in record.getMessage()]
     assert len(warnings) == 1, "a repeated failure is logged once"
+
+
+def test_toasts_are_counted_with_their_folded_repeats() -> None:
+    now = [0.0]
+    toasts = Toasts(clock=lambda: now[0], synchronous=True, deliver_first=3, fold_interval_s=10.0)
+    counter = ToastCounter()
+    delivered = []
+    toasts.subscribe(delivered.append)
+    toasts.subscribe(counter.add)
+    for second in range(10):
+        now[0] = float(second)
+        toasts.post("Ladder broken: bus off", "Control", level="error")
+    assert len(delivered) == 3 and counter.by_level() == {"error": 3}, "repeats 4-10 are folded"
+    now[0] = 12.5  # the fold interval since the last delivery (t=2) has passed
+    toasts.post("Ladder broken: bus off", "Control", level="error")
+    toasts.post("battery low", None, level="warning")
+    assert counter.by_level() == {"error": 11, "warning": 1}

@@ -44,9 +44,10 @@ def test_a_busy_port_is_a_clear_error(cart_class) -> None:
         taken.listen()
         port = taken.getsockname()[1]
         started = time.monotonic()
-        with pytest.raises(DashboardError, match=rf"cannot listen on 127\.0\.0\.1:{port}: .*address already in use"):
+        with pytest.raises(DashboardError, match=rf"cannot listen on 127\.0\.0\.1:{port}: .*address already in use") as raised:
             start_dashboard(SteppedHost(cart_class), ("127.0.0.1", port))
         assert time.monotonic() - started < 5
+        assert isinstance(raised.value, OSError), "the ladder command runs on without a dashboard on OSError"
 
 
 @pytest.mark.parametrize("port", [-1, 70000, "8765"])
