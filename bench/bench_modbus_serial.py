@@ -4,7 +4,8 @@ For each link it runs a 50 Hz loop to absolute deadlines for a few seconds and r
 a baseline measured in the same run (the same loop doing nothing):
 
 - tick: time spent inside read() + write() (what the loop pays),
-- exchange: the background exchange's own duration (write commands + read feedback),
+- exchange: the background exchange's own duration (write commands + read feedback), as the
+  driver records it in diagnostics()["last_exchange_ms"] (each finished exchange, seen per tick),
 - lateness: how late each tick woke.
 
 Run: .venv/bin/python bench/bench_modbus_serial.py [--seconds 4]
@@ -46,7 +47,9 @@ def run_loop(seconds: float, body, exchange_time=None) -> dict[str, list[float]]
         body()
         ticks.append(time.perf_counter() - began)
         if exchange_time is not None:
-            exchanges.append(exchange_time())
+            sample = exchange_time()
+            if sample is not None:
+                exchanges.append(sample)
     return {"tick": ticks, "lateness": lateness, "exchange": exchanges}
 
 
@@ -62,14 +65,24 @@ def report(name: str, figures: dict[str, list[float]]) -> None:
     print(f"{name:<22} " + " | ".join(parts))
 
 
+def exchange_sampler(drive: ModbusDrive | SerialDrive):
+    """The duration of the drive's latest exchange in seconds, or None when none finished since."""
+    seen = {"exchanges": drive.diagnostics()["exchanges"]}
+
+    def sample() -> float | None:
+        health = drive.diagnostics()
+        if health["exchanges"] == seen["exchanges"]:
+            return None
+        seen["exchanges"] = health["exchanges"]
+        return health["last_exchange_ms"] / 1000.0
+
+    return sample
+
+
 def modbus_figures(drive: ModbusDrive, seconds: float) -> dict[str, list[float]]:
     drive.enable()
     drive.set_velocity(1000.0)
-    return run_loop(
-        seconds,
-        lambda: (drive.read(), drive.write()),
-        lambda: drive.diagnostics()["last_exchange_ms"] / 1000.0,
-    )
+    return run_loop(seconds, lambda: (drive.read(), drive.write()), exchange_sampler(drive))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                     serial_drive.read()
                     serial_drive.write()
 
-                figures = run_loop(seconds, body)
+                # status_every=1: every exchange also reads state and error (the worst case).
+                figures = run_loop(seconds, body, exchange_sampler(serial_drive))
                 report("serial ascii pty", figures)
                 print(f"{'':<22} serial exchanges {serial_drive.diagnostics()['exchanges']}, "
                       f"errors {serial_drive.diagnostics()['errors']}")

@@ -7,6 +7,12 @@ to do inside a 20 ms tick without eating a large share of it, and a silent contr
 cost a timeout every tick. A garbage or partial line is a :class:`ProtocolError`, counted and
 kept as ``last_error``; a vanished port (its device gone, or read errors) is closed and
 reopened in the background with backoff.
+
+No command edge is lost: every distinct wanted state a ``write()`` hands over is sent, in order,
+one per exchange, even when the exchange is busy for several ticks; a fault reset is kept until
+an exchange carrying it succeeded. Across a reopen only the latest wanted state is kept.
+This protocol has no quick stop of its own: QUICK_STOP holds closed loop at zero velocity (the
+controller brakes on its velocity ramp) and reads as QUICK_STOP.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,10 +62,16 @@ class SerialDriveSettings:
     def validate(self) -> None:
         if self.motor not in (0, 1):
             raise ValueError(f"motor: must be 0 or 1, got {self.motor}")
-        if self.timeout_s <= 0 or self.stale_after_s <= 0:
-            raise ValueError("timeout_s and stale_after_s must be positive")
+        if self.baudrate <= 0:
+            raise ValueError(f"baudrate: must be positive, got {self.baudrate}")
+        for name in ("timeout_s", "stale_after_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
         if not 0 < self.reconnect_min_s <= self.reconnect_max_s:
-            raise ValueError("reconnect_min_s must be positive and <= reconnect_max_s")
+            raise ValueError(
+                f"reconnect_min_s: must be positive and <= reconnect_max_s, got "
+                f"{self.reconnect_min_s} and {self.reconnect_max_s}"
+            )
         if self.status_every < 1:
             raise ValueError(f"status_every: must be >= 1, got {self.status_every}")
 
@@ -93,13 +106,22 @@ class SerialDrive(Drive):
         self._wanted = WantedState.DISABLED
         self._velocity_rpm = 0.0
         self._reset_requested = False
-        self._pending: tuple[WantedState, float, bool] = (WantedState.DISABLED, 0.0, False)
+        # Handed over by write(), taken by the exchange (both under _lock):
+        self._pending_rpm = 0.0
+        self._wanted_states: deque[WantedState] = deque()  # not yet sent, oldest first
+        self._wanted_in_force = WantedState.DISABLED
+        self._resets_requested = 0
+        self._resets_sent = 0
         self._published = _Published()
         self._feedback = _Published()
         self._state = DriveState.OFFLINE
         self._fault: DriveFault | None = None
         self._exchanges = 0
-        self._counters = {"errors": 0, "protocol_errors": 0, "link_errors": 0, "reopens": 0}
+        self._counters = {
+            "errors": 0, "protocol_errors": 0, "link_errors": 0, "internal_errors": 0, "reopens": 0,
+        }
+        self._last_exchange_s = 0.0
+        self._max_exchange_s = 0.0
         self.last_error: DriverError | None = None
         self._backoff_s = settings.reconnect_min_s
         self._sent_state: int | None = None
@@ -187,7 +209,8 @@ class SerialDrive(Drive):
         motor = self.settings.motor
         if reset:
             self._send("sc")
-        wanted_axis = AXIS_CLOSED_LOOP if wanted is WantedState.ENABLED else AXIS_IDLE
+            self._sent_state = None  # the axis went idle on its error: ask for the state again
+        wanted_axis = AXIS_IDLE if wanted is WantedState.DISABLED else AXIS_CLOSED_LOOP
         velocity = rpm / 60.0 if wanted is WantedState.ENABLED else 0.0
         if wanted_axis != self._sent_state or status:
             self._send(f"w {self._axis}.requested_state {wanted_axis}")
@@ -227,16 +250,20 @@ class SerialDrive(Drive):
                         self._backoff_s = min(self._backoff_s * 2, self.settings.reconnect_max_s)
                         continue
                     self._backoff_s = self.settings.reconnect_min_s
-                    self._counters["reopens"] += 1
+                    with self._lock:
+                        self._counters["reopens"] += 1
+                        self._keep_latest_wanted_locked()
                     logger.info("%s: reopened %s", self.name, self.settings.port)
                 with self._lock:
-                    wanted, rpm, reset = self._pending
+                    wanted = self._wanted_states[0] if self._wanted_states else self._wanted_in_force
+                    rpm = self._pending_rpm
+                    resets = self._resets_requested
+                reset = resets > self._resets_sent
                 status = self._exchanges % self.settings.status_every == 0
+                started = time.monotonic()
                 try:
                     self._exchange_once(wanted, rpm, reset, status)
-                    if reset:
-                        with self._lock:
-                            self._pending = (*self._pending[:2], False)
+                    self._sent(wanted, resets)
                 except ProtocolError as error:
                     self._record(error, "protocol_errors")
                     logger.warning("%s: %s", self.name, error)
@@ -246,9 +273,28 @@ class SerialDrive(Drive):
                     logger.warning("%s: %s", self.name, error)
                     self._close_port()
                 except Exception as error:  # a bug must not end the exchange thread
-                    self._record(DriverError(str(error)), "errors")
+                    self._record(DriverError(f"{self.name}: exchange failed: {error!r}"), "internal_errors")
                     logger.exception("%s: exchange failed", self.name)
-                self._exchanges += 1
+                duration = time.monotonic() - started
+                with self._lock:
+                    self._exchanges += 1
+                    self._last_exchange_s = duration
+                    self._max_exchange_s = max(self._max_exchange_s, duration)
+
+    def _sent(self, wanted: WantedState, resets: int) -> None:
+        """An exchange carrying ``wanted`` (and resets up to ``resets``) succeeded."""
+        with self._lock:
+            if self._wanted_states and self._wanted_states[0] is wanted:
+                self._wanted_in_force = self._wanted_states.popleft()
+            self._resets_sent = max(self._resets_sent, resets)
+
+    def _keep_latest_wanted_locked(self) -> None:
+        # Replaying stale enables to a controller that comes back would be unsafe.
+        if self._wanted_states:
+            latest = self._wanted_states[-1]
+            self._wanted_states.clear()
+            if latest is not self._wanted_in_force:
+                self._wanted_states.append(latest)
 
     def _drain(self) -> None:
         """Drop whatever is left of a garbled answer so the next exchange starts in step."""
@@ -272,16 +318,24 @@ class SerialDrive(Drive):
                 self._fault = DriveFault(feedback.error, f"axis error {feedback.error:#x}", time.monotonic())
         elif feedback.axis_state == AXIS_CLOSED_LOOP:
             self._fault = None
-            self._state = DriveState.ENABLED
+            quick_stop = self._wanted is WantedState.QUICK_STOP
+            self._state = DriveState.QUICK_STOP if quick_stop else DriveState.ENABLED
         else:
             self._fault = None
             self._state = DriveState.ENABLING if self._wanted is WantedState.ENABLED else DriveState.DISABLED
 
     def write(self) -> None:
+        wanted = self._wanted
         with self._lock:
-            reset = self._reset_requested or self._pending[2]
-            self._pending = (self._wanted, self._velocity_rpm, reset)
-        self._reset_requested = False
+            self._pending_rpm = self._velocity_rpm
+            last = self._wanted_states[-1] if self._wanted_states else self._wanted_in_force
+            if wanted is not last:
+                self._wanted_states.append(wanted)
+                if len(self._wanted_states) > 16:
+                    self._keep_latest_wanted_locked()
+            if self._reset_requested:
+                self._resets_requested += 1
+                self._reset_requested = False
         self._wake.set()
 
     # --- commands --------------------------------------------------------------------
@@ -296,11 +350,12 @@ class SerialDrive(Drive):
         self._wanted = WantedState.DISABLED
 
     def quick_stop(self) -> None:
-        """This protocol has no quick stop of its own: command zero and idle the axis."""
+        """Hold closed loop at zero velocity: the controller brakes on its own velocity ramp."""
         self._wanted = WantedState.QUICK_STOP
 
     def reset_fault(self) -> None:
-        self._reset_requested = True
+        with self._lock:
+            self._reset_requested = True
 
     # --- state -----------------------------------------------------------------------
 
@@ -325,12 +380,18 @@ class SerialDrive(Drive):
         with self._lock:
             counters = dict(self._counters)
             last_error = None if self.last_error is None else str(self.last_error)
+            exchanges = self._exchanges
+            last_exchange_s, max_exchange_s = self._last_exchange_s, self._max_exchange_s
+            commands_pending = len(self._wanted_states) + (self._resets_requested > self._resets_sent)
         return {
             "name": self.name,
             "port": self.settings.port,
             "online": self._state is not DriveState.OFFLINE,
             "state": self._state.value,
-            "exchanges": self._exchanges,
+            "exchanges": exchanges,
             **counters,
             "last_error": last_error,
+            "last_exchange_ms": round(last_exchange_s * 1000, 3),
+            "max_exchange_ms": round(max_exchange_s * 1000, 3),
+            "commands_pending": commands_pending,
         }

@@ -7,7 +7,10 @@ answered with nothing (as ODrive does) and counted.
 
 Fault injection: ``garbage`` (each answer is replaced by random bytes and a newline),
 ``silent`` (no answers), and :meth:`SimulatedSerialDrive.disconnect` (closes its port; killing
-the pty pair makes both ends vanish).
+the pty pair makes both ends vanish). :meth:`SimulatedSerialDrive.hold` makes requests wait
+until :meth:`~SimulatedSerialDrive.release`, for tests that need the driver's exchange busy at a
+known moment. What the driver sent is kept: ``velocity_commands`` and ``state_requests`` (recent
+ones, in order) and ``error_clears``.
 
 Command line (a later ``ladder sim`` verb calls :func:`main`)::
 
@@ -26,6 +29,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 
 import serial
@@ -60,6 +64,12 @@ class SimulatedSerialDrive:
         self.error = [0, 0]
         self.bad_requests = 0
         self.requests = 0
+        self.error_clears = 0
+        self.velocity_commands: deque[tuple[int, float]] = deque(maxlen=1024)  # (motor, turns/s)
+        self.state_requests: deque[tuple[int, int]] = deque(maxlen=1024)  # (motor, state)
+        self.request_held = threading.Event()  # set while a request waits in hold()
+        self._released = threading.Event()
+        self._released.set()
         self._last_step = time.monotonic()
         self._random = random.Random(7)
         self._stop = threading.Event()
@@ -77,11 +87,22 @@ class SimulatedSerialDrive:
     def stop(self) -> None:
         """Stop answering and close the port; idempotent."""
         self._stop.set()
+        self._released.set()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
 
     disconnect = stop
+
+    def hold(self) -> None:
+        """Make requests wait until :meth:`release`; ``request_held`` is set once one waits."""
+        self.request_held.clear()
+        self._released.clear()
+
+    def release(self) -> None:
+        """Answer held and later requests again."""
+        self._released.set()
+        self.request_held.clear()
 
     def inject_error(self, code: int, motor: int = 0) -> None:
         """Set an axis error (the axis brakes and goes idle)."""
@@ -107,12 +128,14 @@ class SimulatedSerialDrive:
             self._step()
             if request.verb == "v":
                 self.command_turns_s[request.motor] = request.value
+                self.velocity_commands.append((request.motor, request.value))
                 return None
             if request.verb == "f":
                 motor = request.motor
                 return f"{self.position_turns[motor]:.4f} {self.velocity_turns_s[motor]:.4f}"
             if request.verb == "sc":
                 self.error = [0, 0]
+                self.error_clears += 1
                 return None
             axis, _, name = (request.prop or "").partition(".")
             if axis not in ("axis0", "axis1"):
@@ -127,6 +150,7 @@ class SimulatedSerialDrive:
                     return str(self.axis_state[motor])
                 return INVALID_PROPERTY
             if name == "requested_state" and request.value in (AXIS_IDLE, AXIS_CLOSED_LOOP):
+                self.state_requests.append((motor, int(request.value)))
                 if not self.error[motor]:
                     self.axis_state[motor] = int(request.value)
                 return None
@@ -144,6 +168,9 @@ class SimulatedSerialDrive:
                     return
                 if not line:
                     continue
+                if not self._released.is_set():
+                    self.request_held.set()
+                    self._released.wait()
                 self.requests += 1
                 try:
                     answer = self._answer(line)

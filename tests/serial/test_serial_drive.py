@@ -25,7 +25,11 @@ def test_command_and_feedback_round_trip(loop, serial_drive: SerialDrive, serial
     assert serial_sim.command_turns_s[0] == pytest.approx(15.0)
     assert serial_drive.position_turns > 0
     assert max(durations) < TICK_BUDGET_S
-    assert serial_drive.diagnostics()["errors"] == 0
+    health = serial_drive.diagnostics()
+    assert health["errors"] == 0
+    # The exchange (up to four lines on the pty) is timed; it is bounded by the port timeout.
+    assert 0 < health["last_exchange_ms"] <= health["max_exchange_ms"]
+    assert health["max_exchange_ms"] < 4 * serial_drive.settings.timeout_s * 1000
     serial_drive.disable()
     loop.until(serial_drive, lambda: serial_drive.state is DriveState.DISABLED and abs(serial_drive.actual_velocity) < 1, 5.0)
     assert serial_drive.state is DriveState.DISABLED
@@ -37,7 +41,9 @@ def test_garbage_answers_are_counted_and_survived(loop, serial_drive: SerialDriv
     loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
     serial_sim.garbage = True
     durations = loop.until(serial_drive, lambda: serial_drive.diagnostics()["protocol_errors"] >= 5, 3.0)
+    assert serial_drive.diagnostics()["protocol_errors"] >= 5
     assert isinstance(serial_drive.last_error, ProtocolError)
+    assert serial_drive.diagnostics()["internal_errors"] == 0  # every garbage line was typed
     serial_sim.garbage = False
     serial_drive.set_velocity(600.0)
     durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 600.0), 5.0)
@@ -67,6 +73,7 @@ def test_vanished_port_is_reopened_in_the_background(loop, serial_pair, serial_s
     serial_pair.stop()  # both pty ends vanish
     durations = loop.until(serial_drive, lambda: serial_drive.state is DriveState.OFFLINE, 3.0)
     durations += loop.until(serial_drive, lambda: serial_drive.diagnostics()["link_errors"] >= 2, 3.0)
+    assert serial_drive.diagnostics()["link_errors"] >= 2
     assert serial_drive.state is DriveState.OFFLINE
     assert "odrive" in serial_drive.diagnostics()["last_error"]
 
