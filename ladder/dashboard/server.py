@@ -320,26 +320,26 @@ class DashboardServer:
 
     # --- writes ---
 
-    def _token_refusal(self, request: web.Request) -> web.Response | None:
+    def _token_refusal(self, request: web.Request) -> tuple[int, str] | None:
+        """Why a write request may not write (status, message), or None when its token is right."""
         supplied = request.headers.get(TOKEN_HEADER, "")
         if not supplied:
             authorization = request.headers.get("Authorization", "")
             if authorization.lower().startswith("bearer "):
                 supplied = authorization[7:].strip()
         if not supplied:
-            return _refuse(
-                401, "read-only: writing a field needs the token the ladder command printed at start"
-            )
+            return 401, "read-only: writing a field needs the token the ladder command printed at start"
         if not secrets.compare_digest(supplied.encode(), self.token.encode()):
-            return _refuse(403, "wrong token: use the one the ladder command printed at start")
+            return 403, "wrong token: use the one the ladder command printed at start"
         return None
 
     async def _write_field(self, request: web.Request) -> web.Response:
         refusal = self._token_refusal(request)
         if refusal is not None:
-            logger.warning("dashboard: write to %r refused: %s", request.match_info["name"],
-                           json.loads(refusal.text)["error"])
-            return refusal
+            status, message = refusal
+            logger.warning("dashboard: write to %r from %s refused: %s",
+                           request.match_info["name"], request.remote, message)
+            return _refuse(status, message)
         name = request.match_info["name"]
         field = self._fields_by_name.get(name)
         cart_name = self.host.cart_class.__name__
