@@ -240,6 +240,7 @@ class _Started:
         self.values = values
         self.stop = stop
         self.watch = watch  # () -> {drive name: (enabled, command)} for tracing
+        self.on_change: Any = None  # set by the tracer: called with watch()'s values on a write
 
 
 def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
@@ -318,7 +319,20 @@ def _start_modbus(settings: ModbusSimulatorSettings, workdir: str, cart_config: 
             return {}
         return {f"{settings.name}:drive": (drive.enabled, float(drive.setpoint_rpm))}
 
-    return _Started(settings.name, values, stop, watch)
+    started = _Started(settings.name, values, stop, watch)
+    if drive is not None:
+        # Writes are seen where they land, not at the tracer's next poll: a cart's last write
+        # before it exits must be timed before that exit.
+        original_on_write = drive.on_write
+
+        def on_write(words: dict[str, list[int]]) -> Any:
+            result = original_on_write(words)
+            if started.on_change is not None:
+                started.on_change(watch())
+            return result
+
+        drive.on_write = on_write  # type: ignore[method-assign]
+    return started
 
 
 def _start_serial(settings: SerialSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
@@ -482,17 +496,29 @@ def start_bench(table: Mapping[str, Any], cart_config: Mapping[str, Any], source
 # --- the child process ---------------------------------------------------------------------------
 
 
-def _trace(started: Sequence[_Started], stop: threading.Event) -> None:
-    last: dict[str, tuple[bool, float]] = {}
-    while not stop.wait(0.002):
+class _Tracer:
+    """Prints ``event <monotonic s> <drive> enabled=<0|1> command=<rpm>`` once per change."""
+
+    def __init__(self, started: Sequence[_Started]) -> None:
+        self.started = started
+        self.last: dict[str, tuple[bool, float]] = {}
+        self.lock = threading.Lock()
         for running in started:
-            if running.watch is None:
-                continue
-            for name, value in running.watch().items():
-                if last.get(name) != value:
-                    last[name] = value
-                    print(f"event {time.monotonic():.6f} {name} enabled={int(value[0])} command={value[1]:g}",
-                          flush=True)
+            running.on_change = self.report
+
+    def report(self, values: Mapping[str, tuple[bool, float]]) -> None:
+        now = time.monotonic()
+        with self.lock:
+            for name, value in values.items():
+                if self.last.get(name) != value:
+                    self.last[name] = value
+                    print(f"event {now:.6f} {name} enabled={int(value[0])} command={value[1]:g}", flush=True)
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.wait(0.002):
+            for running in self.started:
+                if running.watch is not None:
+                    self.report(running.watch())
 
 
 def _parse_spec_simulator(entry: Mapping[str, Any]) -> SimulatorSettings:
@@ -535,7 +561,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("ready " + json.dumps({s.name: s.values for s in started}), flush=True)
     tracer = None
     if arguments.trace:
-        tracer = threading.Thread(target=_trace, args=(started, done), name="trace", daemon=True)
+        tracer = threading.Thread(target=_Tracer(started).run, args=(done,), name="trace", daemon=True)
         tracer.start()
 
     def parent_gone() -> None:
