@@ -136,6 +136,7 @@ class ModbusDrive(Drive):
         self.name = settings.name
         self.registers = settings.registers
         self._named = self.registers.named_registers()
+        self._fault_texts = self.registers.fault_text_by_code()
         self._read_plan = plan_reads(self._named, ("actual", "status", "fault_code"))
         self._control_words = ControlWordQueue(
             keep_mask=1 << self.registers.control_fault_reset_bit, initial=0
@@ -240,8 +241,8 @@ class ModbusDrive(Drive):
         if status & (1 << registers.status_fault_bit):
             self._state = DriveState.FAULT
             if self._fault is None or self._fault.code != feedback.fault_code:
-                text = registers.fault_texts.get(
-                    str(feedback.fault_code), f"drive fault code {feedback.fault_code}"
+                text = self._fault_texts.get(
+                    feedback.fault_code, f"drive fault code {feedback.fault_code:#06x}"
                 )
                 self._fault = DriveFault(feedback.fault_code, text, time.monotonic())
                 logger.warning("%s: fault %s: %s", self.name, feedback.fault_code, text)

@@ -24,6 +24,7 @@ from pymodbus.exceptions import ModbusException
 from pymodbus.framer import FramerType
 
 from drivers.modbus.registers import (
+    ModbusError,
     ModbusExceptionError,
     ModbusLinkError,
     ReadSpan,
@@ -38,7 +39,9 @@ class ModbusLinkSettings:
     """How to reach a Modbus device.
 
     ``transport`` "tcp" uses ``host``/``port``; "rtu" uses ``serial_port``/``baudrate``.
-    ``timeout_s`` bounds each transaction (no retries: the next exchange is the retry).
+    ``timeout_s`` bounds each transaction (no retries: the next exchange is the retry). It may
+    exceed the loop interval because no tick waits on it (the exchange runs in the background);
+    keep it under the drive's ``stale_after_s``, or one lost answer reads as an outage.
     """
 
     transport: Literal["tcp", "rtu"] = "tcp"
@@ -229,6 +232,7 @@ class ExchangeWorker:
         self.errors = 0
         self.link_errors = 0
         self.device_errors = 0
+        self.internal_errors = 0
         self.reconnects = 0
         self.last_error: Exception | None = None
         self.last_exchange_s = 0.0
@@ -265,13 +269,15 @@ class ExchangeWorker:
         thread.join(timeout_s)
         return not thread.is_alive()
 
-    def _record(self, error: Exception, link: bool) -> None:
+    def _record(self, error: Exception, kind: Literal["link", "device", "internal"]) -> None:
         with self._lock:
             self.errors += 1
-            if link:
+            if kind == "link":
                 self.link_errors += 1
-            else:
+            elif kind == "device":
                 self.device_errors += 1
+            else:
+                self.internal_errors += 1
             self.last_error = error
 
     def _run(self) -> None:
@@ -289,16 +295,18 @@ class ExchangeWorker:
                 try:
                     self._exchange()
                 except ModbusLinkError as error:
-                    self._record(error, link=True)
+                    self._record(error, "link")
                     logger.warning("%s: link lost: %s", self.link.device, error)
                     self.link.close()
                     self._on_link_down()
                     continue
                 except ModbusExceptionError as error:
-                    self._record(error, link=False)
+                    self._record(error, "device")
                     logger.warning("%s", error)
                 except Exception as error:  # a bug in decoding must not end the thread
-                    self._record(error, link=False)
+                    wrapped = ModbusError(f"{self.link.device}: exchange failed: {error!r}")
+                    wrapped.__cause__ = error
+                    self._record(wrapped, "internal")
                     logger.exception("%s: exchange failed", self.link.device)
                 duration = time.monotonic() - started
                 with self._lock:
@@ -312,7 +320,7 @@ class ExchangeWorker:
         try:
             self.link.connect()
         except ModbusLinkError as error:
-            self._record(error, link=True)
+            self._record(error, "link")
             logger.debug("%s: reconnect failed: %s", self.link.device, error)
             # Back off on the stop event so stop() is never delayed by the backoff.
             self._stop.wait(self._backoff_s)
@@ -334,6 +342,7 @@ class ExchangeWorker:
                 "errors": self.errors,
                 "link_errors": self.link_errors,
                 "device_errors": self.device_errors,
+                "internal_errors": self.internal_errors,
                 "reconnects": self.reconnects,
                 "last_error": None if self.last_error is None else str(self.last_error),
                 "last_exchange_ms": round(self.last_exchange_s * 1000, 3),

@@ -92,8 +92,11 @@ class RegisterSpec:
     writable: bool = False
 
     def validate(self) -> None:
-        if not 0 <= self.address <= 0xFFFF - (self.width // 16 - 1):
-            raise ValueError(f"address {self.address} outside 0..65535")
+        highest = 0xFFFF - (self.width // 16 - 1)
+        if not 0 <= self.address <= highest:
+            raise ValueError(
+                f"address: {self.address} outside 0..{highest} for a {self.width}-bit value"
+            )
         if self.scale == 0:
             raise ValueError("scale must not be 0")
         if self.writable and self.table == "input":
@@ -144,8 +147,8 @@ class DriveRegisterMap:
     """Where a velocity drive keeps its control word, setpoint, actual speed and status.
 
     ``setpoint`` and ``actual`` scale to rpm. The control word's bits and the status word's bits
-    are given by number; ``fault_texts`` maps a fault code (as a decimal string, TOML keys being
-    strings) to a text a person can read.
+    are given by number; ``fault_texts`` maps a fault code (a string, TOML keys being strings:
+    decimal, or hexadecimal with ``0x``) to a text a person can read.
     """
 
     control: RegisterSpec = RegisterSpec(address=0, writable=True)
@@ -176,7 +179,20 @@ class DriveRegisterMap:
         ):
             if not 0 <= getattr(self, name) <= 15:
                 raise ValueError(f"{name}: bit {getattr(self, name)} outside 0..15")
+        self.fault_text_by_code()
         check_no_overlap(self.named_registers())
+
+    def fault_text_by_code(self) -> dict[int, str]:
+        """``fault_texts`` keyed by integer code; ValueError naming a key that is not a number."""
+        by_code: dict[int, str] = {}
+        for key, text in self.fault_texts.items():
+            try:
+                by_code[int(key, 0)] = text
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"fault_texts: key {key!r} is not a fault code (decimal, or hex with 0x)"
+                ) from None
+        return by_code
 
     def named_registers(self) -> dict[str, RegisterSpec]:
         """The map's registers by name."""

@@ -69,9 +69,12 @@ def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(loop, sim_proce
         assert drive.state is DriveState.OFFLINE
         assert drive.actual_velocity == 0.0
         # Keep ticking while it is down: every tick stays short, errors are counted and shown.
-        durations += loop.until(drive, lambda: False, 1.0)
+        attempts_before = drive.diagnostics()["link_errors"]
+        durations += loop.until(drive, lambda: False, 1.5)
         assert max(durations) < TICK_BUDGET_S
         down = drive.diagnostics()
+        # Reconnects back off (0.05, 0.1, 0.2, 0.4, 0.5 s ...) instead of one attempt per tick.
+        assert 1 <= down["link_errors"] - attempts_before <= 8
         assert down["online"] is False and down["link_errors"] >= 1
         assert down["last_error"] and "vfd" in down["last_error"]
 
@@ -167,6 +170,8 @@ def test_fault_bit_is_reported_and_reset_by_an_edge(
         ({"registers": {"actual": {"address": 0}}}, "overlap"),
         ({"registers": {"control": {"address": 0}}}, "control"),
         ({"speed": 3}, "speed"),
+        ({"registers": {"fault_texts": {"E23": "overcurrent"}}}, "fault_texts: key 'E23'"),
+        ({"registers": {"actual": {"address": 65535, "width": 32}}}, "outside 0..65534"),
     ],
 )
 def test_bad_settings_are_clear_errors(mapping: dict, named: str) -> None:
@@ -223,3 +228,36 @@ def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
         assert drive.state is DriveState.ENABLED
     finally:
         drive.close()
+
+
+@pytest.mark.timeout(60)
+def test_rtu_exception_codes_are_typed_errors_and_fault_texts_come_from_config(
+    loop, pty_pair, sim_drive: SimulatedDrive
+) -> None:
+    with SimulatedModbusServer([sim_drive], rtu_port=pty_pair.device_end):
+        drive = ModbusDrive(
+            ModbusDriveSettings.from_mapping(
+                {
+                    "name": "rtu-vfd",
+                    "link": {"transport": "rtu", "serial_port": pty_pair.driver_end},
+                    "registers": {"fault_texts": {"0x2310": "overcurrent", "29952": "comm timeout"}},
+                }
+            )
+        )
+        drive.open()
+        try:
+            with pytest.raises(ModbusExceptionError) as read_only:
+                drive.write_register("status", 1)
+            assert (read_only.value.register, read_only.value.address, read_only.value.code) == ("status", 12, 2)
+            with pytest.raises(ModbusExceptionError) as out_of_range:
+                drive.write_register("setpoint", -7000.0)
+            assert (out_of_range.value.register, out_of_range.value.code) == ("setpoint", 3)
+            assert "rtu-vfd" in str(out_of_range.value) and "illegal data value" in str(out_of_range.value)
+
+            loop.reach_speed(drive, 200.0)
+            sim_drive.inject_fault(0x2310)
+            loop.until(drive, lambda: drive.state is DriveState.FAULT, 2.0)
+            assert drive.fault is not None and drive.fault.text == "overcurrent"
+            assert drive.diagnostics()["errors"] == 0  # refused requests above were not cyclic
+        finally:
+            drive.close()
