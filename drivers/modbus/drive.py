@@ -206,24 +206,23 @@ class ModbusDrive(Drive):
         self._update_state()
 
     def write(self) -> None:
-        control = self._control_word()
         with self._lock:
+            # A reset word is handed over once; the next tick's word clears the bit (an edge).
+            reset, self._reset_requested = self._reset_requested, False
             self._pending_setpoint = (
                 self._velocity_rpm if self._wanted is WantedState.ENABLED else 0.0
             )
-        # A reset word is handed over once; the next tick's word clears the bit (an edge).
-        self._reset_requested = False
-        self._control_words.hand_over(control)
+        self._control_words.hand_over(self._control_word(reset))
         self._worker.wake()
 
-    def _control_word(self) -> int:
+    def _control_word(self, reset: bool) -> int:
         registers = self.registers
         word = 0
         if self._wanted is WantedState.ENABLED:
             word |= 1 << registers.control_enable_bit
         elif self._wanted is WantedState.QUICK_STOP:
             word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
-        if self._reset_requested:
+        if reset:
             word = 1 << registers.control_fault_reset_bit
         return word
 
@@ -320,7 +319,8 @@ class ModbusDrive(Drive):
         self._wanted = WantedState.QUICK_STOP
 
     def reset_fault(self) -> None:
-        self._reset_requested = True
+        with self._lock:
+            self._reset_requested = True
 
     # --- blocking parameter access (init(), tools; not for the tick) ---------------------
 
