@@ -7,6 +7,8 @@ fault"); the loop restarts 200 ms later. With config ``{"diagnostics_fail": True
 
 from __future__ import annotations
 
+import threading
+
 from ladder import CartDefinition, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
 
@@ -20,8 +22,10 @@ class DashboardCart(CartDefinition):
 
     def init(self) -> None:
         self.speed = 0.0
+        self.diagnostics_threads: set[str] = set()
 
     def diagnostics(self) -> dict[str, dict[str, object]]:
+        self.diagnostics_threads.add(threading.current_thread().name)
         if self.config.get("diagnostics_fail"):
             raise RuntimeError("drive did not answer")
         return {

@@ -113,6 +113,7 @@ def test_stream_sends_the_cart_then_live_samples_and_toasts(running) -> None:
     assert toast["loop"] == "Control" and toast["level"] == "error" and toast["count"] == 1
     assert after["loops"][0]["errors"] == 1
     assert after["loops"][0]["last_error"] == "injected fault"
+    assert host.cart.diagnostics_threads == {"ladder-dashboard"}, "sampling runs off the loop threads"
 
 
 def test_samples_are_taken_once_for_all_pages_and_only_while_watched(running) -> None:
