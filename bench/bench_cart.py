@@ -1,0 +1,160 @@
+"""The differential-drive cart on its bench config: CPU, 50 Hz lateness, command response.
+
+Three measurements, printed beside a baseline taken in the same run:
+
+1. ``ladder bench diff_drive --duration S`` as a subprocess (the simulated CANopen drives and BMS
+   run in its process on ``virtual``): CPU % of one core over the steady part of the run (read
+   from /proc, start-up excluded) and the Control loop's lateness p50/p99/max from its summary.
+   Baseline: ``ladder bench`` of an empty 50 Hz cart (no bus, no simulator) for the same time.
+2. Command response: in this process, the cart under ``CartHost`` with the simulated drives; the
+   linear velocity command (upper IO) is stepped from 0 to 0.5 m/s and back several times, and
+   the time until the simulated drives' actual velocity (read on the drive's side) reaches 90 %
+   of the wheel speed asked for is recorded. The cart's acceleration limit (0.8 m/s²) sets most
+   of it: the ideal ramp to 90 % takes 0.5625 s, printed as the baseline.
+
+Run: ``.venv/bin/python bench/bench_cart.py [--duration 60] [--steps 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import textwrap
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+EMPTY_CART = textwrap.dedent(
+    """
+    from ladder import CartDefinition, LadderLogic, use_ladder_logic
+
+    class EmptyCart(CartDefinition):
+        @use_ladder_logic(interval_ms=20)
+        class Control(LadderLogic["EmptyCart"]):
+            def operation(self, iteration):
+                pass
+    """
+)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = int(fields[11]) + int(fields[12])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def run_ladder_bench(cart: str, duration: float, workdir: Path, warmup: float = 5.0) -> dict:
+    """Run ``ladder bench CART`` for ``warmup + duration`` s; CPU over the last ``duration`` s."""
+    summary_path = workdir / f"summary-{abs(hash(cart))}.json"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ladder", "--log-level", "warning", "bench", cart,
+         "--duration", str(warmup + duration), "--no-dashboard", "--summary-json", str(summary_path)],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    time.sleep(warmup)  # a benchmark's fixed warm-up (imports, bus and drive start-up), not a sync
+    cpu_start, wall_start = cpu_seconds(process.pid), time.monotonic()
+    time.sleep(max(0.0, duration - 0.5))
+    cpu_end, wall_end = cpu_seconds(process.pid), time.monotonic()
+    _, stderr = process.communicate(timeout=duration + 60)
+    if process.returncode != 0:
+        raise SystemExit(f"ladder bench {cart} failed ({process.returncode}):\n{stderr}")
+    summary = json.loads(summary_path.read_text())
+    control = summary["loops"]["Control"]
+    return {
+        "cpu_percent": 100.0 * (cpu_end - cpu_start) / (wall_end - wall_start),
+        "ticks": control["ticks"],
+        "late_p50_ms": control["lateness"]["p50_ms"],
+        "late_p99_ms": control["lateness"]["p99_ms"],
+        "late_max_ms": control["lateness"]["max_ms"],
+        "op_p99_ms": control["duration"]["p99_ms"],
+        "restarts": control["restarts"],
+    }
+
+
+def measure_response(steps: int) -> list[float]:
+    """Seconds from a linear velocity command step to 90 % of it at the simulated wheels."""
+    from carts.bench import substitute
+    from carts.diff_drive import DiffDriveCart
+    from carts.common import wheel_mps_to_motor_rpm
+    from drivers.canbus import CanBusSettings, open_can_bus
+    from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive, Simulation
+    from ladder import CartHost
+
+    config = tomllib.loads((REPO / "carts/configs/diff_drive.bench.toml").read_text())
+    channel = f"bench-response-{os.getpid()}"
+    config["can"]["bus"]["channel"] = channel
+    config.pop("bench")
+    config = substitute(config, {})
+    geometry = DiffDriveCart.check_config(config, "bench").cart
+    simulation = Simulation(open_can_bus(CanBusSettings(interface="virtual", channel=channel))).start()
+    left = simulation.add(SimulatedCia402Drive(1))
+    simulation.add(SimulatedCia402Drive(2))
+    simulation.add(SimulatedBms(10))
+    times: list[float] = []
+    try:
+        with CartHost(DiffDriveCart, config) as host:
+            cart = host.cart
+            deadline = time.monotonic() + 10
+            while not all(drive.state.value == "enabled" for drive in (cart.left, cart.right)):
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"the drives did not enable: {cart.drive_states!r}")
+                time.sleep(0.01)  # polling a loop-owned field: there is no event to wait on
+            for step in range(steps * 2):
+                target_mps = 0.5 if step % 2 == 0 else 0.0
+                start_rpm = left.velocity
+                goal_rpm = wheel_mps_to_motor_rpm(target_mps, geometry.wheel_radius_m, geometry.gear_ratio)
+                threshold = start_rpm + 0.9 * (goal_rpm - start_rpm)
+                rising = goal_rpm > start_rpm
+                started = time.monotonic()
+                cart.linear_velocity_cmd = target_mps
+                while (left.velocity < threshold) if rising else (left.velocity > threshold):
+                    if time.monotonic() - started > 5:
+                        raise SystemExit("the drive did not follow the command within 5 s")
+                    time.sleep(0.001)  # sampling the simulated drive's state at 1 kHz
+                times.append(time.monotonic() - started)
+                time.sleep(0.5)  # let it settle before the next step
+    finally:
+        simulation.stop()
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds of steady running (default 60)")
+    parser.add_argument("--steps", type=int, default=5, help="command steps up (and down) for the response")
+    arguments = parser.parse_args()
+    with tempfile.TemporaryDirectory() as folder:
+        workdir = Path(folder)
+        empty = workdir / "empty_cart.py"
+        empty.write_text(EMPTY_CART)
+        print(f"measuring {arguments.duration:g} s each (after a 5 s warm-up) on {os.cpu_count()} cores ...",
+              flush=True)
+        baseline = run_ladder_bench(f"{empty}:EmptyCart", arguments.duration, workdir)
+        cart = run_ladder_bench("diff_drive", arguments.duration, workdir)
+    print()
+    print(f"{'':34}{'CPU % 1 core':>13}{'late p50':>10}{'p99':>8}{'max ms':>8}{'op p99':>8}{'ticks':>7}{'restarts':>9}")
+    for label, row in (("baseline: empty 50 Hz cart", baseline), ("diff_drive on its bench", cart)):
+        print(f"{label:34}{row['cpu_percent']:>13.1f}{row['late_p50_ms']:>10.3f}{row['late_p99_ms']:>8.3f}"
+              f"{row['late_max_ms']:>8.3f}{row['op_p99_ms']:>8.3f}{row['ticks']:>7}{row['restarts']:>9}")
+    print("goal: <= 10 % of one core, Control lateness p99 <= 0.5 ms")
+    times = measure_response(arguments.steps)
+    ideal = 0.9 * 0.5 / 0.8  # 90 % of a 0.5 m/s step at the cart's 0.8 m/s² ramp
+    print()
+    print(f"UpperIO linear_velocity_cmd step 0 <-> 0.5 m/s -> simulated drive at 90 %, {len(times)} steps:")
+    print(f"  baseline (the acceleration ramp alone): {ideal * 1000:.0f} ms")
+    print(f"  measured: median {statistics.median(times) * 1000:.0f} ms, max {max(times) * 1000:.0f} ms "
+          f"(median {(statistics.median(times) - ideal) * 1000:.0f} ms beyond the ramp)")
+
+
+if __name__ == "__main__":
+    main()
