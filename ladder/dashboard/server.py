@@ -81,7 +81,12 @@ class DashboardServer:
         sample_interval_s: float = 0.25,
     ) -> None:
         bind_host, port = address
-        if not isinstance(port, int) or not 0 <= port <= 65535:
+        if not isinstance(bind_host, str) or not bind_host:
+            raise DashboardError(
+                f"dashboard: bind address {bind_host!r} is not a host; give one such as 127.0.0.1 "
+                "(0.0.0.0 to listen on every interface)"
+            )
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise DashboardError(f"dashboard: port {port!r} is not a port number (0-65535)")
         if not sample_interval_s > 0:
             raise DashboardError(f"dashboard: sample_interval_s must be > 0, got {sample_interval_s!r}")

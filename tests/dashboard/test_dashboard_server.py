@@ -50,10 +50,16 @@ def test_a_busy_port_is_a_clear_error(cart_class) -> None:
         assert isinstance(raised.value, OSError), "the ladder command runs on without a dashboard on OSError"
 
 
-@pytest.mark.parametrize("port", [-1, 70000, "8765"])
+@pytest.mark.parametrize("port", [-1, 70000, "8765", True])
 def test_a_bad_port_is_a_clear_error(cart_class, port) -> None:
     with pytest.raises(DashboardError, match="is not a port number"):
         start_dashboard(SteppedHost(cart_class), ("127.0.0.1", port))
+
+
+@pytest.mark.parametrize("bind_host", ["", None])
+def test_an_empty_bind_address_is_refused_rather_than_every_interface(cart_class, bind_host) -> None:
+    with pytest.raises(DashboardError, match="is not a host"):
+        start_dashboard(SteppedHost(cart_class), (bind_host, 0))
 
 
 def test_page_files_are_served_and_need_nothing_from_outside(cart_class, http) -> None:
