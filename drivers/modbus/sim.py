@@ -17,7 +17,7 @@ Behaviour of the drive:
   read-only register → 0x02 (pymodbus's read-only convention); a setpoint beyond
   ``max_rpm`` → 0x03 (illegal data value); ``device_failure`` set → 0x04;
 - fault injection: :meth:`SimulatedDrive.inject_fault`, ``stall``; on the server ``silent``
-  (requests are swallowed), ``delay_s`` (answers come late) and :meth:`SimulatedModbusServer.hold`
+  (answers are dropped, though requests still act on the drive: a broken return path), ``delay_s`` (answers come late) and :meth:`SimulatedModbusServer.hold`
   (answers wait until :meth:`~SimulatedModbusServer.release`, for tests that need the driver's
   exchange to be busy at a known moment);
 - what the driver sent is kept: ``control_words`` (each control word written, in order, recent
@@ -316,7 +316,7 @@ class SimulatedBattery(_Peer):
 class SimulatedModbusServer:
     """Serves one or more simulated peers over TCP (loopback) or RTU, on its own thread.
 
-    ``silent`` swallows every answer (a dead device on a live link); ``delay_s`` delays answers.
+    ``silent`` drops every answer (requests are still applied); ``delay_s`` delays answers.
     """
 
     def __init__(

@@ -8,7 +8,7 @@ from drivers.base import DriveNotFoundError, DriveState
 from drivers.config import ConfigError
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.registers import ModbusExceptionError
-from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
+from drivers.modbus.sim import COMM_TIMEOUT_FAULT, DriveDynamics, SimulatedDrive, SimulatedModbusServer
 
 # A tick only hands over commands and picks up results: bounded far below the 20 ms interval
 # (a generous margin for a busy 2-core machine; bench/ has the tight figures).
@@ -261,3 +261,34 @@ def test_rtu_exception_codes_are_typed_errors_and_fault_texts_come_from_config(
             assert drive.diagnostics()["errors"] == 0  # refused requests above were not cyclic
         finally:
             drive.close()
+
+
+@pytest.mark.timeout(60)
+def test_link_down_longer_than_drive_watchdog_comes_back_faulted_not_enabled(loop) -> None:
+    sim_drive = SimulatedDrive(dynamics=DriveDynamics(watchdog_s=0.3))
+    server = SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", 0)).start()
+    port = server.port
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": port, "reconnect_max_s": 0.2}})
+    )
+    drive.open()
+    try:
+        loop.reach_speed(drive, 800.0)
+        server.stop()  # nothing reaches the drive: its own watchdog (0.3 s) must stop it
+        loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
+        loop.until(drive, lambda: False, 0.5)
+        server = SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", port)).start()
+
+        loop.until(drive, lambda: drive.state is DriveState.FAULT, 3.0)
+        assert drive.state is DriveState.FAULT and drive.fault is not None
+        assert drive.fault.code == COMM_TIMEOUT_FAULT
+        loop.until(drive, lambda: False, 0.5)  # the driver does not reset on its own
+        assert drive.state is DriveState.FAULT and not sim_drive.enabled
+        assert sim_drive.fault_resets == 0 and abs(drive.actual_velocity) < 800.0
+
+        drive.reset_fault()
+        loop.reach_speed(drive, 800.0)
+        assert drive.state is DriveState.ENABLED and sim_drive.fault_resets == 1
+    finally:
+        drive.close()
+        server.stop()
