@@ -227,9 +227,10 @@ function drawPlot(group, now) {
   context.fillStyle = "#6a7380";
   context.font = "11px system-ui, sans-serif";
   context.lineWidth = 1;
+  const digits = Math.max(0, Math.min(6, 1 - Math.floor(Math.log10(high - low - 2 * pad))));
   for (const value of [low + pad, (low + high) / 2, high - pad]) {
     context.beginPath(); context.moveTo(left, y(value)); context.lineTo(width - right, y(value)); context.stroke();
-    context.fillText(formatNumber(value, 2), 2, y(value) + 4);
+    context.fillText(value.toFixed(digits), 2, y(value) + 4);
   }
   context.fillText(`-${span} s`, left, height - 3);
   context.fillText("now", width - right - 22, height - 3);

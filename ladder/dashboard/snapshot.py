@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Mapping
 from typing import Any
 
 from ladder.fields import FieldKind, IOField, fields_of
@@ -105,7 +106,7 @@ class DiagnosticsReader:
         try:
             devices = cart.diagnostics()
             result = {
-                str(device): dict(values) for device, values in (devices or {}).items()
+                str(device): flatten(values) for device, values in (devices or {}).items()
             }
         except Exception as error:
             message = f"diagnostics() failed: {error_message(error)}"
@@ -115,6 +116,18 @@ class DiagnosticsReader:
             return {}
         self.last_failure = None
         return result
+
+
+def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A device's values with nested mappings spread out as ``outer.inner`` keys."""
+    flat: dict[str, Any] = {}
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
 
 
 def field_values(host: Any, fields: list[IOField[Any]]) -> dict[str, Any]:

@@ -35,6 +35,7 @@ class DashboardCart(CartDefinition):
                 "temperature_c": 31.5,
                 "faulted": False,
                 "firmware": "sim-1.0",
+                "link": {"frames_sent": self.control_ticks, "open": True},
             }
         }
 

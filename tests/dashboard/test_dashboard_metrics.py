@@ -96,6 +96,8 @@ def test_metrics_of_a_stepped_host_match_its_stats_including_a_fault(stepped, ht
                  device="wheel_drive", key="temperature_c") == 31.5
     assert value(families, "ladder_device_value", "ladder_device_value",
                  device="wheel_drive", key="faulted") == 0
+    assert value(families, "ladder_device_value", "ladder_device_value",
+                 device="wheel_drive", key="link.frames_sent") == host.cart.control_ticks, "nested values spread out"
     assert ("ladder_device_value", (("device", "wheel_drive"), ("key", "firmware"))) not in (
         families["ladder_device_value"]["samples"]
     ), "text diagnostics are not numbers"
