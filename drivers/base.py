@@ -13,6 +13,7 @@ its native units. Carts convert to wheel speed.
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -120,6 +121,64 @@ class Drive(ABC):
     @abstractmethod
     def diagnostics(self) -> dict[str, Any]:
         """Counters and health for dashboards: errors, reconnects, link state."""
+
+
+class CommandedDrive(Drive):
+    """A Drive that keeps what the host asked for; subclasses send it in ``write()``.
+
+    The command methods only record: the wanted state, the velocity command, and a pending
+    fault-reset request, which stays pending until the subclass takes it with
+    :meth:`_take_reset_request` when it actually sends the reset edge.
+    """
+
+    def __init__(self) -> None:
+        self._wanted = WantedState.DISABLED
+        self._command_rpm = 0.0
+        self._reset_requested = False
+
+    def set_velocity(self, rpm: float) -> None:
+        """Set the velocity command in motor rpm, sent by the next ``write()``."""
+        if isinstance(rpm, bool) or not isinstance(rpm, (int, float)) or not math.isfinite(rpm):
+            raise ValueError(f"{self.describe()}: velocity command must be a finite number, got {rpm!r}")
+        self._command_rpm = float(rpm)
+
+    def enable(self) -> None:
+        self._wanted = WantedState.ENABLED
+
+    def disable(self) -> None:
+        self._wanted = WantedState.DISABLED
+
+    def quick_stop(self) -> None:
+        self._wanted = WantedState.QUICK_STOP
+
+    def reset_fault(self) -> None:
+        self._reset_requested = True
+
+    def describe(self) -> str:
+        """The drive as error messages name it."""
+        return f"drive {self.name!r}"
+
+    @property
+    def wanted_state(self) -> WantedState:
+        """What the host last asked for (DISABLED again after the drive was lost or closed)."""
+        return self._wanted
+
+    @property
+    def velocity_command(self) -> float:
+        """The velocity in rpm the next ``write()`` sends: the command while enabled, else 0."""
+        return self._command_rpm if self._wanted is WantedState.ENABLED else 0.0
+
+    def _forget_commands(self) -> None:
+        """Back to disabled at zero with no pending reset (drive lost, or being closed)."""
+        self._wanted = WantedState.DISABLED
+        self._command_rpm = 0.0
+        self._reset_requested = False
+
+    def _take_reset_request(self) -> bool:
+        """True once per reset_fault() call: the caller is sending the reset now."""
+        requested = self._reset_requested
+        self._reset_requested = False
+        return requested
 
 
 class Battery(ABC):

@@ -80,9 +80,19 @@ class _Recorder:
             self.maximum = seconds
         self.buckets[bisect.bisect_left(HISTOGRAM_BOUNDS_S, seconds)] += 1
 
+    def copy(self) -> _Recorder:
+        """A copy taken quickly (under the writer's lock); sort and summarise it afterwards."""
+        copied = _Recorder.__new__(_Recorder)
+        copied.window = self.window[: min(self.count, WINDOW)]
+        copied.position = self.position
+        copied.count = self.count
+        copied.maximum = self.maximum
+        copied.total = self.total
+        copied.buckets = list(self.buckets)
+        return copied
+
     def distribution(self) -> Distribution:
-        filled = min(self.count, WINDOW)
-        recent = sorted(self.window[:filled]) if self.count < WINDOW else sorted(self.window)
+        recent = sorted(self.window[: min(self.count, WINDOW)])
 
         def percentile(fraction: float) -> float:
             if not recent:
@@ -212,20 +222,26 @@ class StatsRecorder:
                 rate = 0.0  # no tick for a while: the last measured rate is stale
             elif mark is not None and rate == 0.0 and now > mark:
                 rate = (self.ticks - self._rate_mark_ticks) / (now - mark)  # first window
-            return LoopStats(
-                name=self.name,
-                interval_ms=self.interval_ms,
-                state=state,
-                ticks=self.ticks,
-                iteration=iteration,
-                tick_rate_hz=rate,
-                lateness=self.lateness.distribution(),
-                duration=self.duration.distribution(),
-                overruns=self.overruns,
-                skipped=self.skipped,
-                restarts=self.restarts,
-                errors=self.errors,
-                stalls=self.stalls,
-                last_error=self.last_error,
-                realtime=self.realtime,
-            )
+            lateness = self.lateness.copy()
+            duration = self.duration.copy()
+            counters = (self.ticks, self.overruns, self.skipped, self.restarts, self.errors,
+                        self.stalls, self.last_error, self.realtime)
+        # sorting the windows happens outside the lock the loop thread takes after each tick
+        ticks, overruns, skipped, restarts, errors, stalls, last_error, realtime = counters
+        return LoopStats(
+            name=self.name,
+            interval_ms=self.interval_ms,
+            state=state,
+            ticks=ticks,
+            iteration=iteration,
+            tick_rate_hz=rate,
+            lateness=lateness.distribution(),
+            duration=duration.distribution(),
+            overruns=overruns,
+            skipped=skipped,
+            restarts=restarts,
+            errors=errors,
+            stalls=stalls,
+            last_error=last_error,
+            realtime=realtime,
+        )

@@ -36,7 +36,7 @@ import canopen
 from canopen import objectdictionary as od_types
 
 from drivers.base import (
-    Drive,
+    CommandedDrive,
     DriveFault,
     DriveNotFoundError,
     DriverError,
@@ -102,10 +102,11 @@ def struct_code(object_dictionary: canopen.ObjectDictionary, index: int, who: st
     return code
 
 
-class Cia402Drive(Drive):
+class Cia402Drive(CommandedDrive):
     """A CiA 402 velocity drive on a :class:`CanOpenNetwork` (implements :class:`Drive`)."""
 
     def __init__(self, network: CanOpenNetwork, settings: Cia402DriveSettings) -> None:
+        super().__init__()
         self.network = network
         self.settings = settings
         self.name = settings.display_name
@@ -123,9 +124,6 @@ class Cia402Drive(Drive):
         self._tpdo_has_mode = False
         self._latest_tpdo: tuple[bytes, float] | None = None
         self._tpdo_received = threading.Event()
-        self._wanted = WantedState.DISABLED
-        self._command_rpm = 0.0
-        self._reset_requested = False
         self._last_controlword = int(Controlword.DISABLE_VOLTAGE)
         self._cia402_state: Cia402State | None = None
         self._statusword: int | None = None
@@ -278,8 +276,7 @@ class Cia402Drive(Drive):
         if not self._opened:
             return
         self._opened = False
-        self._wanted = WantedState.DISABLED
-        self._command_rpm = 0.0
+        self._forget_commands()
         recovery = self._recovery_thread
         if recovery is not None:
             recovery.join(self.settings.close_timeout_s)
@@ -431,10 +428,8 @@ class Cia402Drive(Drive):
         self._offline_since = now
         self._offline_reason = reason
         self._state = DriveState.OFFLINE
-        self._wanted = WantedState.DISABLED
-        self._command_rpm = 0.0
+        self._forget_commands()
         self._cia402_state = None
-        self._reset_requested = False
         self._stats["lost"] += 1
         logger.warning("%s lost: %s; command zeroed, wanted state DISABLED", self._who, reason)
         self._maybe_start_recovery(now)
@@ -480,43 +475,14 @@ class Cia402Drive(Drive):
 
     # -- commands -------------------------------------------------------------------------------
 
-    def set_velocity(self, rpm: float) -> None:
-        """Set the velocity command in motor rpm (sent by the next ``write()``)."""
-        if not isinstance(rpm, (int, float)) or not math.isfinite(rpm):
-            raise ValueError(f"{self._who}: velocity command must be a finite number, got {rpm!r}")
-        self._command_rpm = float(rpm)
-
-    def enable(self) -> None:
-        """Ask for OPERATION ENABLED."""
-        self._wanted = WantedState.ENABLED
-
-    def disable(self) -> None:
-        """Ask for the power stage off (READY TO SWITCH ON)."""
-        self._wanted = WantedState.DISABLED
-
-    def quick_stop(self) -> None:
-        """Ask for QUICK STOP ACTIVE (the drive brakes on its quick stop ramp)."""
-        self._wanted = WantedState.QUICK_STOP
-
-    def reset_fault(self) -> None:
-        """Ask for a fault reset (a rising edge of controlword bit 7 on the next ``write()``)."""
-        self._reset_requested = True
+    def describe(self) -> str:
+        return self._who
 
     # -- state -----------------------------------------------------------------------------------
 
     @property
     def state(self) -> DriveState:
         return self._state
-
-    @property
-    def wanted_state(self) -> WantedState:
-        """What the host last asked for (DISABLED after the drive was lost)."""
-        return self._wanted
-
-    @property
-    def velocity_command(self) -> float:
-        """The velocity command in rpm that the next ``write()`` sends (0 unless enabled)."""
-        return self._command_rpm if self._wanted is WantedState.ENABLED else 0.0
 
     @property
     def actual_velocity(self) -> float:
