@@ -242,3 +242,22 @@ def pymodbus_simulator(tmp_path: Path) -> Iterator[PymodbusSimulator]:
     simulator = PymodbusSimulator(tmp_path, free_tcp_port(), free_tcp_port()).start()
     yield simulator
     simulator.kill()
+
+
+def check_ticks_never_wait(durations: list[float]) -> None:
+    """Assert ticks only handed commands over and picked results up, never waiting on the link.
+
+    The median is what a tick costs (a tick doing bus I/O would cost at least one transaction,
+    ~0.2 ms on TCP, ~3 ms on RTU); the max allows a GIL hand-over on a busy 2-core machine
+    (5 ms switch interval) but not a transaction timeout (100 ms). bench/ has the tight figures.
+    """
+    assert durations, "no ticks ran"
+    ordered = sorted(durations)
+    median = ordered[len(ordered) // 2]
+    assert median < 0.001, f"median tick {median * 1000:.2f} ms"
+    assert ordered[-1] < 0.015, f"longest tick {ordered[-1] * 1000:.2f} ms"
+
+
+@pytest.fixture
+def ticks_never_wait() -> Callable[[list[float]], None]:
+    return check_ticks_never_wait

@@ -10,13 +10,9 @@ from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.registers import ModbusExceptionError
 from drivers.modbus.sim import COMM_TIMEOUT_FAULT, DriveDynamics, SimulatedDrive, SimulatedModbusServer
 
-# A tick only hands over commands and picks up results: bounded far below the 20 ms interval
-# (a generous margin for a busy 2-core machine; bench/ has the tight figures).
-TICK_BUDGET_S = 0.005
-
 
 def test_tcp_50hz_loop_drives_to_speed_and_reads_it_back(
-    loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
+    ticks_never_wait, loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
 ) -> None:
     durations = loop.reach_speed(tcp_drive, 1500.0)
     assert tcp_drive.state is DriveState.ENABLED
@@ -24,7 +20,7 @@ def test_tcp_50hz_loop_drives_to_speed_and_reads_it_back(
     assert sim_drive.setpoint_rpm == pytest.approx(1500.0)
     # 3000 rpm/s: 0.5 s of ramp, so the loop saw intermediate speeds, not a jump.
     assert len(durations) >= 20
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
     tcp_drive.set_velocity(-800.0)
     loop.reach_speed(tcp_drive, -800.0)
     assert tcp_drive.actual_velocity == pytest.approx(-800.0, abs=1.0)
@@ -32,7 +28,7 @@ def test_tcp_50hz_loop_drives_to_speed_and_reads_it_back(
 
 
 @pytest.mark.timeout(60)
-def test_rtu_on_pty_50hz_loop_drives_to_speed(loop, pty_pair, sim_drive: SimulatedDrive) -> None:
+def test_rtu_on_pty_50hz_loop_drives_to_speed(ticks_never_wait, loop, pty_pair, sim_drive: SimulatedDrive) -> None:
     with SimulatedModbusServer([sim_drive], rtu_port=pty_pair.device_end, baudrate=115200):
         drive = ModbusDrive(
             ModbusDriveSettings.from_mapping(
@@ -43,7 +39,7 @@ def test_rtu_on_pty_50hz_loop_drives_to_speed(loop, pty_pair, sim_drive: Simulat
         try:
             durations = loop.reach_speed(drive, 1200.0)
             assert drive.actual_velocity == pytest.approx(1200.0, abs=1.0)
-            assert max(durations) < TICK_BUDGET_S
+            ticks_never_wait(durations)
             assert drive.diagnostics()["errors"] == 0
         finally:
             drive.close()
@@ -51,7 +47,7 @@ def test_rtu_on_pty_50hz_loop_drives_to_speed(loop, pty_pair, sim_drive: Simulat
 
 
 @pytest.mark.timeout(90)
-def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(loop, sim_process_factory, tcp_port: int) -> None:
+def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(ticks_never_wait, loop, sim_process_factory, tcp_port: int) -> None:
     port = tcp_port
     server = sim_process_factory("drive", "--tcp", f"127.0.0.1:{port}").start()
     drive = ModbusDrive(
@@ -71,7 +67,7 @@ def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(loop, sim_proce
         # Keep ticking while it is down: every tick stays short, errors are counted and shown.
         attempts_before = drive.diagnostics()["link_errors"]
         durations += loop.until(drive, lambda: False, 1.5)
-        assert max(durations) < TICK_BUDGET_S
+        ticks_never_wait(durations)
         down = drive.diagnostics()
         # Reconnects back off (0.05, 0.1, 0.2, 0.4, 0.5 s ...) instead of one attempt per tick.
         assert 1 <= down["link_errors"] - attempts_before <= 8
@@ -82,14 +78,14 @@ def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(loop, sim_proce
         durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
         assert drive.state is DriveState.ENABLED
         assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
-        assert max(durations) < TICK_BUDGET_S
+        ticks_never_wait(durations)
         assert drive.diagnostics()["reconnects"] >= 1
     finally:
         drive.close()
 
 
 def test_silent_and_slow_server_never_block_the_tick(
-    loop, tcp_drive: ModbusDrive, tcp_server: SimulatedModbusServer
+    ticks_never_wait, loop, tcp_drive: ModbusDrive, tcp_server: SimulatedModbusServer
 ) -> None:
     loop.reach_speed(tcp_drive, 500.0)
     tcp_server.silent = True
@@ -100,7 +96,7 @@ def test_silent_and_slow_server_never_block_the_tick(
     tcp_server.delay_s = 0.03  # answers later than a tick
     durations += loop.reach_speed(tcp_drive, 700.0, seconds=10.0)
     assert tcp_drive.actual_velocity == pytest.approx(700.0, abs=1.0)
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
 
 
 def test_exception_responses_are_typed_errors_naming_register_and_reason(
@@ -148,7 +144,7 @@ def test_open_with_no_server_names_the_drive_and_address(tcp_port: int) -> None:
 
 
 def test_fault_bit_is_reported_and_reset_by_an_edge(
-    loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
+    ticks_never_wait, loop, tcp_drive: ModbusDrive, sim_drive: SimulatedDrive
 ) -> None:
     loop.reach_speed(tcp_drive, 300.0)
     sim_drive.inject_fault(0x2310)
@@ -158,7 +154,7 @@ def test_fault_bit_is_reported_and_reset_by_an_edge(
     tcp_drive.reset_fault()
     durations = loop.reach_speed(tcp_drive, 300.0)
     assert tcp_drive.state is DriveState.ENABLED and tcp_drive.fault is None
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
 
 
 @pytest.mark.parametrize(
@@ -182,7 +178,7 @@ def test_bad_settings_are_clear_errors(mapping: dict, named: str) -> None:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("pty_vanishes", [False, True], ids=["server-killed", "server-and-pty-gone"])
 def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
-    loop, sim_process_factory, pty_pair, pty_vanishes: bool
+    ticks_never_wait, loop, sim_process_factory, pty_pair, pty_vanishes: bool
 ) -> None:
     def start_server():
         return sim_process_factory("drive", "--rtu", pty_pair.device_end).start()
@@ -208,7 +204,7 @@ def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
         durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
         assert drive.state is DriveState.OFFLINE and drive.actual_velocity == 0.0
         durations += loop.until(drive, lambda: False, 1.0)  # keeps ticking while it is down
-        assert max(durations) < TICK_BUDGET_S
+        ticks_never_wait(durations)
         down = drive.diagnostics()
         assert down["online"] is False
         assert down["link_errors"] >= 2 and down["errors"] > errors_before
@@ -220,7 +216,7 @@ def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
         durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
         assert drive.state is DriveState.ENABLED
         assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
-        assert max(durations) < TICK_BUDGET_S
+        ticks_never_wait(durations)
         # Back for good: a further second of ticks adds no error.
         errors_back = drive.diagnostics()["errors"]
         loop.until(drive, lambda: False, 1.0)

@@ -18,13 +18,13 @@ def make_drive(port: int) -> ModbusDrive:
 
 
 @pytest.mark.timeout(90)
-def test_drive_to_speed_exceptions_and_restart_against_pymodbus_simulator(loop, pymodbus_simulator) -> None:
+def test_drive_to_speed_exceptions_and_restart_against_pymodbus_simulator(ticks_never_wait, loop, pymodbus_simulator) -> None:
     drive = make_drive(pymodbus_simulator.port)
     drive.open()
     try:
         durations = loop.reach_speed(drive, 1234.0)
         assert drive.actual_velocity == pytest.approx(1234.0, abs=0.01)
-        assert max(durations) < 0.005
+        ticks_never_wait(durations)
 
         with pytest.raises(ModbusExceptionError) as read_only:
             drive.write_register("status", 1)
@@ -37,7 +37,7 @@ def test_drive_to_speed_exceptions_and_restart_against_pymodbus_simulator(loop, 
         durations += loop.reach_speed(drive, -400.0, seconds=10.0)
         assert drive.actual_velocity == pytest.approx(-400.0, abs=0.01)
         assert drive.diagnostics()["reconnects"] >= 1
-        assert max(durations) < 0.005
+        ticks_never_wait(durations)
     finally:
         drive.close()
 

@@ -10,21 +10,19 @@ from drivers.serial.drive import SerialDrive, SerialDriveSettings
 from drivers.serial.protocol import ProtocolError
 from drivers.serial.sim import SimulatedSerialDrive
 
-TICK_BUDGET_S = 0.005
-
 
 def at_speed(drive: SerialDrive, rpm: float) -> bool:
     return drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0
 
 
-def test_command_and_feedback_round_trip(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+def test_command_and_feedback_round_trip(ticks_never_wait, loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
     serial_drive.enable()
     serial_drive.set_velocity(900.0)
     durations = loop.until(serial_drive, lambda: at_speed(serial_drive, 900.0), 5.0)
     assert at_speed(serial_drive, 900.0)
     assert serial_sim.command_turns_s[0] == pytest.approx(15.0)
     assert serial_drive.position_turns > 0
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
     health = serial_drive.diagnostics()
     assert health["errors"] == 0
     # The exchange (up to four lines on the pty) is timed; it is bounded by the port timeout.
@@ -35,7 +33,7 @@ def test_command_and_feedback_round_trip(loop, serial_drive: SerialDrive, serial
     assert serial_drive.state is DriveState.DISABLED
 
 
-def test_garbage_answers_are_counted_and_survived(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+def test_garbage_answers_are_counted_and_survived(ticks_never_wait, loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
     serial_drive.enable()
     serial_drive.set_velocity(300.0)
     loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
@@ -48,10 +46,10 @@ def test_garbage_answers_are_counted_and_survived(loop, serial_drive: SerialDriv
     serial_drive.set_velocity(600.0)
     durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 600.0), 5.0)
     assert at_speed(serial_drive, 600.0)
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
 
 
-def test_silent_controller_goes_offline_and_comes_back(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
+def test_silent_controller_goes_offline_and_comes_back(ticks_never_wait, loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
     serial_drive.enable()
     serial_drive.set_velocity(300.0)
     loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
@@ -61,11 +59,11 @@ def test_silent_controller_goes_offline_and_comes_back(loop, serial_drive: Seria
     serial_sim.silent = False
     durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
     assert at_speed(serial_drive, 300.0)
-    assert max(durations) < TICK_BUDGET_S
+    ticks_never_wait(durations)
 
 
 @pytest.mark.timeout(60)
-def test_vanished_port_is_reopened_in_the_background(loop, serial_pair, serial_sim: SimulatedSerialDrive, serial_drive: SerialDrive) -> None:
+def test_vanished_port_is_reopened_in_the_background(ticks_never_wait, loop, serial_pair, serial_sim: SimulatedSerialDrive, serial_drive: SerialDrive) -> None:
     serial_drive.enable()
     serial_drive.set_velocity(450.0)
     loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 5.0)
@@ -82,7 +80,7 @@ def test_vanished_port_is_reopened_in_the_background(loop, serial_pair, serial_s
         durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 10.0)
         assert at_speed(serial_drive, 450.0)
         assert serial_drive.diagnostics()["reopens"] >= 1
-        assert max(durations) < TICK_BUDGET_S
+        ticks_never_wait(durations)
 
 
 def test_axis_error_is_a_fault_cleared_by_reset(loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive) -> None:
