@@ -25,13 +25,13 @@ import subprocess
 import sys
 import tempfile
 import textwrap
-import threading
 import time
-import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from ladder.configfile import read_toml  # noqa: E402
 
 EMPTY_CART = textwrap.dedent(
     """
@@ -90,7 +90,7 @@ def measure_response(steps: int) -> list[float]:
     from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive, Simulation
     from ladder import CartHost
 
-    config = tomllib.loads((REPO / "carts/configs/diff_drive.bench.toml").read_text())
+    config = read_toml(str(REPO / "carts/configs/diff_drive.bench.toml"))
     channel = f"bench-response-{os.getpid()}"
     config["can"]["bus"]["channel"] = channel
     config.pop("bench")

@@ -14,7 +14,6 @@ bare loop's, and the cost of one tick's bookkeeping measured without sleeping.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import threading
 import time

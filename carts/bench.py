@@ -59,6 +59,7 @@ from typing import Any, Literal
 from drivers.base import DriverError
 from drivers.canbus import CanBusSettings
 from drivers.config import ConfigError, settings_from_mapping
+from ladder.configfile import read_toml
 
 logger = logging.getLogger("ladder.carts.bench")
 
@@ -540,10 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     arguments = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="simulators %(name)s: %(message)s")
     if arguments.config:
-        import tomllib
-
-        with open(arguments.config, "rb") as file:
-            config = tomllib.load(file)
+        config = read_toml(arguments.config)
         bench = read_bench_settings(config.get("bench"), arguments.config)
         spec = {"simulators": [asdict(s) for s in bench.simulators], "cart_config": config}
     else:

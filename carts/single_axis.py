@@ -28,7 +28,7 @@ from carts.common import (
     stop_and_close,
     wheel_mps_to_motor_rpm,
 )
-from drivers.base import Battery, Drive, DriveState
+from drivers.base import Drive, DriveState
 from ladder import CartDefinition, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
 
@@ -131,7 +131,7 @@ class SingleAxisCart(CartDefinition):
                 if drive.fault is not None:
                     reason += f": {drive.fault.text}"
             elif self.follow_tripped:
-                reason = f"wheel not following its command"
+                reason = "wheel not following its command"
             else:
                 reason = ""
             cart.stop_reason = reason

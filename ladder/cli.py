@@ -12,12 +12,12 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 from typing import Any, Sequence
 
 from ladder import console
 from ladder.cart import discover_loops
+from ladder.configfile import read_toml
 from ladder.errors import CartInitError, LadderError
 from ladder.fields import FieldKind, fields_of
 from ladder.host import CartHost
@@ -88,13 +88,7 @@ def configure_logging(level: str, log_format: str) -> None:
 def read_config(path: str | None) -> dict[str, Any] | None:
     if path is None:
         return None
-    try:
-        with open(path, "rb") as file:
-            return tomllib.load(file)
-    except FileNotFoundError:
-        raise LadderError(f"config {path!r}: no such file") from None
-    except tomllib.TOMLDecodeError as error:
-        raise LadderError(f"config {path!r}: not valid TOML: {error}") from None
+    return read_toml(path)
 
 
 def parse_address(text: str) -> tuple[str, int]:
