@@ -247,9 +247,10 @@ def _run_host(
     def show() -> None:
         view = [
             f"cart {cart_class.__name__} ({run.target})" + (f" config {run.config_path}" if run.config_path else ""),
-            console.loop_table(host.stats()),
-            console.field_lines(host.cart),
         ]
+        if server is not None:  # repeated here: on a terminal the redraw wipes the first print
+            view.append(f"dashboard {server.url}  token for writes: {server.token}")
+        view += [console.loop_table(host.stats()), console.field_lines(host.cart)]
         if toasts:
             view.append("toasts:\n  " + "\n  ".join(toasts[-5:]))
         text = "\n".join(part for part in view if part)
