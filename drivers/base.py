@@ -13,7 +13,9 @@ its native units. Carts convert to wheel speed.
 from __future__ import annotations
 
 import enum
+import logging
 import math
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -129,12 +131,22 @@ class CommandedDrive(Drive):
     The command methods only record: the wanted state, the velocity command, and a pending
     fault-reset request, which stays pending until the subclass takes it with
     :meth:`_take_reset_request` when it actually sends the reset edge.
+
+    The safety rule every drive keeps: when the drive is lost (its state becomes OFFLINE after it
+    was online), the subclass calls :meth:`_drive_lost`, which forgets every command; while
+    offline the subclass sends nothing but "disabled, velocity zero"; after the outage the drive
+    stays DISABLED until the host calls :meth:`enable` again.
     """
+
+    #: Where :meth:`_drive_lost` logs; each driver names its own ``ladder.drivers.<protocol>``.
+    _logger: logging.Logger = logging.getLogger("ladder.drivers")
 
     def __init__(self) -> None:
         self._wanted = WantedState.DISABLED
         self._command_rpm = 0.0
         self._reset_requested = False
+        # reset_fault() may come from another thread than write(); no request may be lost.
+        self._reset_lock = threading.Lock()
 
     def set_velocity(self, rpm: float) -> None:
         """Set the velocity command in motor rpm, sent by the next ``write()``."""
@@ -152,7 +164,8 @@ class CommandedDrive(Drive):
         self._wanted = WantedState.QUICK_STOP
 
     def reset_fault(self) -> None:
-        self._reset_requested = True
+        with self._reset_lock:
+            self._reset_requested = True
 
     def describe(self) -> str:
         """The drive as error messages name it."""
@@ -170,15 +183,35 @@ class CommandedDrive(Drive):
 
     def _forget_commands(self) -> None:
         """Back to disabled at zero with no pending reset (drive lost, or being closed)."""
-        self._wanted = WantedState.DISABLED
-        self._command_rpm = 0.0
-        self._reset_requested = False
+        with self._reset_lock:
+            self._wanted = WantedState.DISABLED
+            self._command_rpm = 0.0
+            self._reset_requested = False
 
     def _take_reset_request(self) -> bool:
         """True once per reset_fault() call: the caller is sending the reset now."""
-        requested = self._reset_requested
-        self._reset_requested = False
+        with self._reset_lock:
+            requested = self._reset_requested
+            self._reset_requested = False
         return requested
+
+    def _drive_lost(self, reason: str) -> None:
+        """The drive was just lost: forget every command and say so (see the class docstring)."""
+        self._forget_commands()
+        self._logger.warning(
+            "%s lost (%s): commands forgotten; it stays DISABLED at zero until enable() is called again",
+            self.describe(), reason,
+        )
+
+    def _watch_for_loss(self, was_online: bool, reason: str) -> bool:
+        """Call after the state is updated: applies the safety rule if it just became OFFLINE.
+
+        True when the drive was just lost.
+        """
+        lost = was_online and self.state is DriveState.OFFLINE
+        if lost:
+            self._drive_lost(reason)
+        return lost
 
 
 class Battery(ABC):

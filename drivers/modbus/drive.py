@@ -4,8 +4,10 @@ Each ``write()`` hands this tick's control word and setpoint to a background exc
 :mod:`drivers.modbus.link` for why) and each ``read()`` takes the latest feedback it published;
 neither waits on the bus. Every distinct control word a ``write()`` hands over reaches the device,
 in order, even when the exchange is busy for several ticks (see :class:`ControlWordQueue`), so no
-fault-reset, enable or quick-stop edge is lost. When feedback is older than ``stale_after_s``
-the drive reads as OFFLINE. Exception responses to the cyclic exchange are counted and kept in
+fault-reset, enable or quick-stop edge is lost. When feedback is older than ``stale_after_s``,
+or the link went down, the drive reads as OFFLINE and is lost: its commands are forgotten, every
+exchange sends control word 0 and setpoint 0 until it is back, and it stays DISABLED until the
+host calls ``enable()`` again (:class:`~drivers.base.CommandedDrive`). Exception responses to the cyclic exchange are counted and kept in
 ``last_error`` (a :class:`ModbusExceptionError` naming register and reason); the blocking
 ``read_register`` / ``write_register`` calls (for ``init()`` and tools) raise them.
 """
@@ -19,7 +21,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.base import Drive, DriveFault, DriveNotFoundError, DriveState, WantedState
+from drivers.base import CommandedDrive, DriveFault, DriveNotFoundError, DriveState, WantedState
 from drivers.config import settings_from_mapping
 from drivers.modbus.link import ExchangeWorker, ModbusLink, ModbusLinkSettings
 from drivers.modbus.registers import (
@@ -63,9 +65,9 @@ class ControlWordQueue:
     per exchange (one per tick at most), so the device sees each for a whole tick: a pulse
     shorter than the device's own scan could be missed.
 
-    While the link is down only the last word with ``keep_mask`` bits (the fault reset) and the
-    latest word are kept: replaying stale enables to a drive that comes back would be unsafe.
-    The same collapse bounds the queue at ``limit`` words.
+    When the drive is lost, :meth:`forget` drops every unsent word: replaying stale enables to a
+    drive that comes back would be unsafe. Beyond ``limit`` unsent words only the last word with
+    ``keep_mask`` bits (the fault reset) and the latest word are kept (:meth:`collapse`).
     """
 
     def __init__(self, keep_mask: int, initial: int = 0, limit: int = 16) -> None:
@@ -93,10 +95,15 @@ class ControlWordQueue:
     def sent(self, word: int) -> None:
         """Record that a write carrying ``word`` was answered by the device."""
         with self._lock:
+            # An answer to a word taken before forget() must not bring that word back.
             if self._pending and self._pending[0] == word:
                 self._current = self._pending.popleft()
-            elif not self._pending:
-                self._current = word
+
+    def forget(self, word: int = 0) -> None:
+        """Drop every unsent word; from now on the exchanges send ``word`` (the drive was lost)."""
+        with self._lock:
+            self._pending.clear()
+            self._current = word
 
     def collapse(self) -> None:
         """Keep only the last word with ``keep_mask`` bits and the latest word."""
@@ -128,10 +135,13 @@ class _Feedback:
     fault_code: int = 0
 
 
-class ModbusDrive(Drive):
+class ModbusDrive(CommandedDrive):
     """A drive whose control word, setpoint, actual speed and status live in Modbus registers."""
 
+    _logger = logger
+
     def __init__(self, settings: ModbusDriveSettings) -> None:
+        super().__init__()
         self.settings = settings
         self.name = settings.name
         self.registers = settings.registers
@@ -146,10 +156,10 @@ class ModbusDrive(Drive):
             self._link, self._exchange, self._link_down, self._control_words.collapse
         )
         self._lock = threading.Lock()
-        self._wanted = WantedState.DISABLED
-        self._velocity_rpm = 0.0
-        self._reset_requested = False
         self._pending_setpoint = 0.0
+        self._link_losses = 0  # counted by the exchange thread, under _lock
+        self._link_losses_seen = 0  # as of the last read()
+        self._link_loss_error = ""  # the error that took the link down last
         self._published = _Feedback()
         self._feedback = _Feedback()
         self._state = DriveState.OFFLINE
@@ -185,8 +195,7 @@ class ModbusDrive(Drive):
 
     def close(self) -> None:
         """Command zero speed and power off (bounded by ``close_timeout_s``), then disconnect."""
-        self._wanted = WantedState.DISABLED
-        self._velocity_rpm = 0.0
+        self._forget_commands()
         stopped = self._worker.stop(self.settings.close_timeout_s)
         if not stopped:
             logger.warning("%s: exchange thread still busy at close", self.name)
@@ -202,25 +211,48 @@ class ModbusDrive(Drive):
     # --- the tick ------------------------------------------------------------------------
 
     def read(self) -> None:
+        was_online = self._state is not DriveState.OFFLINE
+        with self._lock:
+            link_losses, link_loss_error = self._link_losses, self._link_loss_error
         self._feedback = self._take_published()
         self._update_state()
+        if link_losses != self._link_losses_seen:
+            # Even if it is back already: it went away since the last tick, maybe restarted.
+            self._link_losses_seen = link_losses
+            self._state = DriveState.OFFLINE
+            reason = f"link down: {link_loss_error}"
+        else:
+            reason = f"no feedback for more than {self.settings.stale_after_s:g} s"
+        if self._watch_for_loss(was_online, reason):
+            with self._lock:
+                self._send_only_disabled_locked()
 
     def write(self) -> None:
         with self._lock:
-            # A reset word is handed over once; the next tick's word clears the bit (an edge).
-            reset, self._reset_requested = self._reset_requested, False
-            self._pending_setpoint = (
-                self._velocity_rpm if self._wanted is WantedState.ENABLED else 0.0
-            )
-        self._control_words.hand_over(self._control_word(reset))
+            # Lost (as of read(), or since: the exchange thread saw the link go down meanwhile):
+            # leave the reset pending and send nothing but disabled, zero.
+            lost = self._state is DriveState.OFFLINE or self._link_losses != self._link_losses_seen
+            if lost:
+                self._send_only_disabled_locked()
+            else:
+                # A reset word is handed over once; the next tick's word clears the bit (an edge).
+                word = self._control_word(self._wanted, self._take_reset_request())
+                self._pending_setpoint = self.velocity_command
+                # Under _lock, so a link loss in the exchange thread cannot slip in between.
+                self._control_words.hand_over(word)
         self._worker.wake()
 
-    def _control_word(self, reset: bool) -> int:
+    def _send_only_disabled_locked(self) -> None:
+        """Unsent words dropped: every exchange from now sends control word 0 and setpoint 0."""
+        self._pending_setpoint = 0.0
+        self._control_words.forget(0)
+
+    def _control_word(self, wanted: WantedState, reset: bool) -> int:
         registers = self.registers
         word = 0
-        if self._wanted is WantedState.ENABLED:
+        if wanted is WantedState.ENABLED:
             word |= 1 << registers.control_enable_bit
-        elif self._wanted is WantedState.QUICK_STOP:
+        elif wanted is WantedState.QUICK_STOP:
             word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
         if reset:
             word = 1 << registers.control_fault_reset_bit
@@ -301,26 +333,14 @@ class ModbusDrive(Drive):
             self._published = published
 
     def _link_down(self) -> None:
-        self._control_words.collapse()
-        logger.debug("%s: link down, feedback goes stale", self.name)
-
-    # --- commands ------------------------------------------------------------------------
-
-    def set_velocity(self, rpm: float) -> None:
-        self._velocity_rpm = float(rpm)
-
-    def enable(self) -> None:
-        self._wanted = WantedState.ENABLED
-
-    def disable(self) -> None:
-        self._wanted = WantedState.DISABLED
-
-    def quick_stop(self) -> None:
-        self._wanted = WantedState.QUICK_STOP
-
-    def reset_fault(self) -> None:
+        # The device may restart before the link is back: the first exchange then must not
+        # carry the enable word (or setpoint) in force before the loss.
         with self._lock:
-            self._reset_requested = True
+            self._link_losses += 1
+            self._link_loss_error = str(self._worker.last_error)
+            self._published = _Feedback()
+            self._send_only_disabled_locked()
+        logger.debug("%s: link down, sending disabled at zero once it is back", self.name)
 
     # --- blocking parameter access (init(), tools; not for the tick) ---------------------
 
@@ -351,11 +371,6 @@ class ModbusDrive(Drive):
     @property
     def fault(self) -> DriveFault | None:
         return self._fault
-
-    @property
-    def wanted(self) -> WantedState:
-        """What the host last asked for."""
-        return self._wanted
 
     @property
     def last_error(self) -> Exception | None:

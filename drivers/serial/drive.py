@@ -10,7 +10,10 @@ reopened in the background with backoff.
 
 No command edge is lost: every distinct wanted state a ``write()`` hands over is sent, in order,
 one per exchange, even when the exchange is busy for several ticks; a fault reset is kept until
-an exchange carrying it succeeded. Across a reopen only the latest wanted state is kept.
+an exchange carrying it succeeded. When the drive is lost (a link error closed the port, or
+feedback is older than ``stale_after_s``) its commands are forgotten, the exchanges send only
+idle at velocity zero, and it stays DISABLED until the host calls ``enable()`` again
+(:class:`~drivers.base.CommandedDrive`).
 This protocol has no quick stop of its own: QUICK_STOP holds closed loop at zero velocity (the
 controller brakes on its velocity ramp) and reads as QUICK_STOP.
 """
@@ -26,7 +29,7 @@ from typing import Any
 
 import serial
 
-from drivers.base import Drive, DriveFault, DriveNotFoundError, DriveState, DriverError, WantedState
+from drivers.base import CommandedDrive, DriveFault, DriveNotFoundError, DriverError, DriveState, WantedState
 from drivers.config import settings_from_mapping
 from drivers.serial.protocol import (
     AXIS_CLOSED_LOOP,
@@ -90,10 +93,13 @@ class _Published:
     error: int = 0
 
 
-class SerialDrive(Drive):
+class SerialDrive(CommandedDrive):
     """One axis of an ODrive-style controller on a serial port."""
 
+    _logger = logger
+
     def __init__(self, settings: SerialDriveSettings) -> None:
+        super().__init__()
         self.settings = settings
         self.name = settings.name
         self._axis = f"axis{settings.motor}"
@@ -103,15 +109,14 @@ class SerialDrive(Drive):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._wanted = WantedState.DISABLED
-        self._velocity_rpm = 0.0
-        self._reset_requested = False
         # Handed over by write(), taken by the exchange (both under _lock):
         self._pending_rpm = 0.0
         self._wanted_states: deque[WantedState] = deque()  # not yet sent, oldest first
         self._wanted_in_force = WantedState.DISABLED
         self._resets_requested = 0
         self._resets_sent = 0
+        self._link_losses = 0  # port closed on a link error; counted under _lock
+        self._link_losses_seen = 0  # as of the last read()
         self._published = _Published()
         self._feedback = _Published()
         self._state = DriveState.OFFLINE
@@ -187,7 +192,7 @@ class SerialDrive(Drive):
 
     def close(self) -> None:
         """Zero velocity and idle the axis (bounded by the port timeout), then close the port."""
-        self._wanted = WantedState.DISABLED
+        self._forget_commands()
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
@@ -272,6 +277,11 @@ class SerialDrive(Drive):
                     self._record(error, "link_errors")
                     logger.warning("%s: %s", self.name, error)
                     self._close_port()
+                    with self._lock:
+                        # The controller may restart before the port is back: send idle first.
+                        self._link_losses += 1
+                        self._published = _Published()
+                        self._send_only_disabled_locked()
                 except Exception as error:  # a bug must not end the exchange thread
                     self._record(DriverError(f"{self.name}: exchange failed: {error!r}"), "internal_errors")
                     logger.exception("%s: exchange failed", self.name)
@@ -287,6 +297,14 @@ class SerialDrive(Drive):
             if self._wanted_states and self._wanted_states[0] is wanted:
                 self._wanted_in_force = self._wanted_states.popleft()
             self._resets_sent = max(self._resets_sent, resets)
+
+    def _send_only_disabled_locked(self) -> None:
+        """Unsent states and resets dropped: every exchange from now sends idle at zero."""
+        self._pending_rpm = 0.0
+        self._wanted_states.clear()
+        if self._wanted_in_force is not WantedState.DISABLED:
+            self._wanted_states.append(WantedState.DISABLED)
+        self._resets_sent = self._resets_requested
 
     def _keep_latest_wanted_locked(self) -> None:
         # Replaying stale enables to a controller that comes back would be unsafe.
@@ -307,10 +325,18 @@ class SerialDrive(Drive):
     # --- the tick --------------------------------------------------------------------
 
     def read(self) -> None:
+        was_online = self._state is not DriveState.OFFLINE
         with self._lock:
             self._feedback = _Published(**vars(self._published))
+            link_losses = self._link_losses
         feedback = self._feedback
-        if self._thread is None or time.monotonic() - feedback.time > self.settings.stale_after_s:
+        reason = f"no feedback for more than {self.settings.stale_after_s:g} s"
+        if link_losses != self._link_losses_seen:
+            # Even if it is back already: it went away since the last tick, maybe restarted.
+            self._link_losses_seen = link_losses
+            self._state = DriveState.OFFLINE
+            reason = f"link down: {self.last_error}"
+        elif self._thread is None or time.monotonic() - feedback.time > self.settings.stale_after_s:
             self._state = DriveState.OFFLINE
         elif feedback.error:
             self._state = DriveState.FAULT
@@ -323,39 +349,31 @@ class SerialDrive(Drive):
         else:
             self._fault = None
             self._state = DriveState.ENABLING if self._wanted is WantedState.ENABLED else DriveState.DISABLED
+        if self._watch_for_loss(was_online, reason):
+            with self._lock:
+                self._send_only_disabled_locked()
 
     def write(self) -> None:
         wanted = self._wanted
         with self._lock:
-            self._pending_rpm = self._velocity_rpm
-            last = self._wanted_states[-1] if self._wanted_states else self._wanted_in_force
-            if wanted is not last:
-                self._wanted_states.append(wanted)
-                if len(self._wanted_states) > 16:
-                    self._keep_latest_wanted_locked()
-            if self._reset_requested:
-                self._resets_requested += 1
-                self._reset_requested = False
+            # Lost (as of read(), or since: the exchange thread closed the port meanwhile):
+            # leave the reset pending and send nothing but idle at zero.
+            if self._state is DriveState.OFFLINE or self._link_losses != self._link_losses_seen:
+                self._send_only_disabled_locked()
+            else:
+                self._pending_rpm = self.velocity_command
+                last = self._wanted_states[-1] if self._wanted_states else self._wanted_in_force
+                if wanted is not last:
+                    self._wanted_states.append(wanted)
+                    if len(self._wanted_states) > 16:
+                        self._keep_latest_wanted_locked()
+                if self._take_reset_request():
+                    self._resets_requested += 1
         self._wake.set()
-
-    # --- commands --------------------------------------------------------------------
-
-    def set_velocity(self, rpm: float) -> None:
-        self._velocity_rpm = float(rpm)
-
-    def enable(self) -> None:
-        self._wanted = WantedState.ENABLED
-
-    def disable(self) -> None:
-        self._wanted = WantedState.DISABLED
 
     def quick_stop(self) -> None:
         """Hold closed loop at zero velocity: the controller brakes on its own velocity ramp."""
-        self._wanted = WantedState.QUICK_STOP
-
-    def reset_fault(self) -> None:
-        with self._lock:
-            self._reset_requested = True
+        super().quick_stop()
 
     # --- state -----------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from pymodbus.client import ModbusTcpClient
 
-from drivers.base import DriveState
+from drivers.base import DriveState, WantedState
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
 from drivers.serial.ptypair import PtyPair
@@ -170,6 +170,15 @@ class DriveLoop:
             lambda: drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0,
             seconds,
         )
+
+    def until_back_disabled(self, drive: ModbusDrive, seconds: float = 10.0) -> list[float]:
+        """Tick a lost drive until it is back; check it is DISABLED at zero and stays so for 0.5 s."""
+        durations = self.until(drive, lambda: drive.state is not DriveState.OFFLINE, seconds)
+        assert drive.state is DriveState.DISABLED, drive.diagnostics()
+        assert drive.wanted_state is WantedState.DISABLED and drive.velocity_command == 0.0
+        durations += self.until(drive, lambda: drive.state is not DriveState.DISABLED, 0.5)
+        assert drive.state is DriveState.DISABLED and abs(drive.actual_velocity) < 1.0, drive.diagnostics()
+        return durations
 
 
 @pytest.fixture

@@ -90,7 +90,7 @@ def run_trip_scenario(config: dict[str, Any], stall, unstall) -> CartHost:
         stall()
         assert cart.tripped.wait(10), "DaemonVal did not trip when the drive stopped following"
         assert cart.trips == 1
-        assert cart.drive.wanted.value == "disabled"
+        assert cart.drive.wanted_state.value == "disabled"
         unstall()
         stats = host.stats()["DriveLoop"]
         assert stats.errors == 0 and stats.restarts == 0

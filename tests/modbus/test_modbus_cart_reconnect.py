@@ -1,8 +1,9 @@
 """Under CartHost (real loop threads, real clock): the Modbus server is killed mid-run and comes back.
 
 The 50 Hz loop must keep ticking at its rate without a restart or an exception, the driver must
-count and show the errors (cart monitors and ``diagnostics()``), and the drive must be back at
-speed once the server returns. Run over TCP on loopback and over RTU on a socat pty pair.
+count and show the errors (cart monitors and ``diagnostics()``), and once the server returns the
+drive must be back DISABLED at zero, stay so, and drive to speed again only when the cart asks
+(``enable()``). Run over TCP on loopback and over RTU on a socat pty pair.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 import pytest
 from ladder import CartDefinition, CartHost, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
-from drivers.base import DriveState
+from drivers.base import DriveState, WantedState
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 
 INTERVAL_MS = 20
@@ -26,6 +27,7 @@ class ReconnectTestCart(CartDefinition):
     """One Modbus drive driven at ``v_cmd``; its link health shown as monitors."""
 
     v_cmd = upper_io(0.0)
+    enable_requests = upper_io(0, description="each increase asks the drive to enable once")
     v_est = lower_io(0.0)
     drive_online = monitor(False)
     drive_errors = monitor(0)
@@ -54,9 +56,15 @@ class ReconnectTestCart(CartDefinition):
 
     @use_ladder_logic(interval_ms=INTERVAL_MS)
     class DriveLoop(LadderLogic["ReconnectTestCart"]):
+        def __init__(self) -> None:
+            self.enable_requests_seen = 0
+
         def operation(self, iteration: int) -> None:
             cart = self.cart
             cart.drive.read()
+            if cart.enable_requests > self.enable_requests_seen:
+                self.enable_requests_seen = cart.enable_requests
+                cart.drive.enable()
             cart.v_est = cart.drive.actual_velocity
             health = cart.drive.diagnostics()
             cart.drive_online = health["online"]
@@ -120,8 +128,17 @@ def test_server_killed_under_cart_host_loop_keeps_ticking_errors_shown_reconnect
         check_loop_health(before, host.stats()["DriveLoop"], time.monotonic() - started)
 
         sim_process_factory("drive", *where).start()
+        # Back, but not driving: the driver forgot its commands when the drive was lost.
+        assert cart.wait_until(lambda: cart.drive_online, 10.0), cart.diagnostics()
+        assert cart.drive_reconnects >= 1 and cart.drive.wanted_state is WantedState.DISABLED
+        assert cart.drive.velocity_command == 0.0
+        # It stays DISABLED at zero for as long as nobody asks (here half a second of ticks).
+        assert cart.wait_until(lambda: cart.drive.state is DriveState.DISABLED, 2.0), cart.diagnostics()
+        assert not cart.wait_until(lambda: cart.drive.state is not DriveState.DISABLED, 0.5)
+        assert abs(cart.v_est) < 1.0 and cart.diagnostics()["left"]["state"] == "disabled"
+
+        cart.enable_requests += 1  # the cart's own logic asks again
         assert cart.wait_until(cart.at_speed, 10.0), cart.diagnostics()
-        assert cart.drive_online and cart.drive_reconnects >= 1
         assert cart.diagnostics()["left"]["state"] == "enabled"
         check_loop_health(before, host.stats()["DriveLoop"], time.monotonic() - started)
     finally:

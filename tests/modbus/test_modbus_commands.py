@@ -150,8 +150,11 @@ def test_fault_reset_asked_while_the_link_is_down_is_sent_when_it_returns(
         loop.until(drive, lambda: drive.state is DriveState.ENABLED, 5.0)
         assert drive.state is DriveState.ENABLED and drive.fault is None
         assert sim_drive.fault_resets == resets_before + 1
-        # Only the reset and the latest word were kept: no stale quick stop or disable replayed.
-        assert words_since(sim_drive, mark)[:2] == [RESET, ENABLE]
+        words = words_since(sim_drive, mark)
+        # Back, it first gets "disabled, zero"; then only the reset and the latest word asked
+        # while it was away: no stale quick stop or disable replayed.
+        distinct = [word for index, word in enumerate(words) if index == 0 or word != words[index - 1]]
+        assert distinct[:3] == [0, RESET, ENABLE]
     finally:
         drive.close()
         server.stop()

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.base import DriveNotFoundError, DriveState
+import logging
+import math
+
+from drivers.base import DriveNotFoundError, DriveState, WantedState
 from drivers.config import ConfigError
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.registers import ModbusExceptionError
@@ -75,7 +78,8 @@ def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(ticks_never_wai
         assert down["last_error"] and "vfd" in down["last_error"]
 
         sim_process_factory("drive", "--tcp", f"127.0.0.1:{port}").start()
-        durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
+        durations = loop.until_back_disabled(drive)  # not re-enabled on its own
+        durations += loop.reach_speed(drive, 1000.0)  # enable() again
         assert drive.state is DriveState.ENABLED
         assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
         ticks_never_wait(durations)
@@ -94,6 +98,7 @@ def test_silent_and_slow_server_never_block_the_tick(
     assert tcp_drive.diagnostics()["link_errors"] >= 1
     tcp_server.silent = False
     tcp_server.delay_s = 0.03  # answers later than a tick
+    durations += loop.until_back_disabled(tcp_drive)
     durations += loop.reach_speed(tcp_drive, 700.0, seconds=10.0)
     assert tcp_drive.actual_velocity == pytest.approx(700.0, abs=1.0)
     ticks_never_wait(durations)
@@ -213,7 +218,8 @@ def test_rtu_server_killed_mid_run_loop_keeps_ticking_and_reconnects(
         if pty_vanishes:
             pty_pair.start()
         start_server()
-        durations = loop.reach_speed(drive, 1000.0, seconds=10.0)
+        durations = loop.until_back_disabled(drive)  # not re-enabled on its own
+        durations += loop.reach_speed(drive, 1000.0)  # enable() again
         assert drive.state is DriveState.ENABLED
         assert drive.actual_velocity == pytest.approx(1000.0, abs=1.0)
         ticks_never_wait(durations)
@@ -259,15 +265,25 @@ def test_rtu_exception_codes_are_typed_errors_and_fault_texts_come_from_config(
             drive.close()
 
 
+def open_drive_on_own_server(watchdog_s: float) -> tuple[SimulatedDrive, SimulatedModbusServer, ModbusDrive]:
+    """A simulated device, a server the test may stop and start again on its port, an open drive."""
+    sim_drive = SimulatedDrive(dynamics=DriveDynamics(watchdog_s=watchdog_s))
+    server = SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", 0)).start()
+    drive = ModbusDrive(
+        ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": server.port, "reconnect_max_s": 0.2}})
+    )
+    try:
+        drive.open()
+    except Exception:
+        server.stop()
+        raise
+    return sim_drive, server, drive
+
+
 @pytest.mark.timeout(60)
 def test_link_down_longer_than_drive_watchdog_comes_back_faulted_not_enabled(loop) -> None:
-    sim_drive = SimulatedDrive(dynamics=DriveDynamics(watchdog_s=0.3))
-    server = SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", 0)).start()
+    sim_drive, server, drive = open_drive_on_own_server(watchdog_s=0.3)
     port = server.port
-    drive = ModbusDrive(
-        ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": port, "reconnect_max_s": 0.2}})
-    )
-    drive.open()
     try:
         loop.reach_speed(drive, 800.0)
         server.stop()  # nothing reaches the drive: its own watchdog (0.3 s) must stop it
@@ -288,3 +304,46 @@ def test_link_down_longer_than_drive_watchdog_comes_back_faulted_not_enabled(loo
     finally:
         drive.close()
         server.stop()
+
+
+@pytest.mark.timeout(60)
+def test_lost_drive_forgets_its_commands_and_comes_back_disabled_until_enabled(
+    ticks_never_wait, loop, caplog: pytest.LogCaptureFixture
+) -> None:
+    # No comm watchdog on the device: it would run on at 800 rpm for ever if the driver resumed.
+    sim_drive, server, drive = open_drive_on_own_server(watchdog_s=60.0)
+    port = server.port
+    try:
+        loop.reach_speed(drive, 800.0)
+        server.stop()
+        drive.reset_fault()  # asked just before the loss is forgotten with the rest
+        caplog.set_level(logging.WARNING, logger="ladder.drivers.modbus")
+        durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
+        assert drive.wanted_state is WantedState.DISABLED and drive.velocity_command == 0.0
+        lost = [r for r in caplog.records if r.name == "ladder.drivers.modbus" and "forgotten" in r.getMessage()]
+        assert len(lost) == 1 and "'vfd' lost (link down: vfd: " in lost[0].getMessage()
+        durations += loop.until(drive, lambda: False, 0.3)
+        assert sim_drive.enabled  # nothing reached the device while the link was down
+
+        server = SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", port)).start()
+        durations += loop.until_back_disabled(drive)
+        # The first words after the outage were "disabled, zero", not the enable in force before.
+        assert not sim_drive.enabled and sim_drive.control == 0 and sim_drive.setpoint_rpm == 0.0
+        assert sim_drive.fault_resets == 0
+        ticks_never_wait(durations)
+
+        drive.enable()
+        drive.set_velocity(600.0)
+        loop.until(drive, lambda: drive.state is DriveState.ENABLED and abs(drive.actual_velocity - 600.0) < 1.0, 5.0)
+        assert drive.state is DriveState.ENABLED and sim_drive.setpoint_rpm == pytest.approx(600.0)
+    finally:
+        drive.close()
+        server.stop()
+
+
+def test_set_velocity_refuses_non_finite_numbers(tcp_drive: ModbusDrive) -> None:
+    tcp_drive.set_velocity(100.0)
+    for bad in (math.nan, math.inf, -math.inf, "100", True):
+        with pytest.raises(ValueError, match=r"drive 'vfd'.*finite number"):
+            tcp_drive.set_velocity(bad)
+    assert tcp_drive._command_rpm == 100.0  # unchanged by the refused values

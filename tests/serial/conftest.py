@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.base import DriveState, WantedState
 from drivers.serial.drive import SerialDrive, SerialDriveSettings
 from drivers.serial.ptypair import PtyPair
 from drivers.serial.sim import SimulatedSerialDrive
@@ -31,6 +32,15 @@ class SerialLoop:
             delay = start + tick * 0.02 - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        return durations
+
+    def until_back_disabled(self, drive: SerialDrive, seconds: float = 10.0) -> list[float]:
+        """Tick a lost drive until it is back; check it is DISABLED at zero and stays so for 0.5 s."""
+        durations = self.until(drive, lambda: drive.state is not DriveState.OFFLINE, seconds)
+        assert drive.state is DriveState.DISABLED, drive.diagnostics()
+        assert drive.wanted_state is WantedState.DISABLED and drive.velocity_command == 0.0
+        durations += self.until(drive, lambda: drive.state is not DriveState.DISABLED, 0.5)
+        assert drive.state is DriveState.DISABLED and abs(drive.actual_velocity) < 1.0, drive.diagnostics()
         return durations
 
 

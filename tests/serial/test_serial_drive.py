@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.base import DriveNotFoundError, DriveState
+import logging
+import math
+
+from drivers.base import DriveNotFoundError, DriveState, WantedState
 from drivers.config import ConfigError
 from drivers.serial.drive import SerialDrive, SerialDriveSettings
-from drivers.serial.protocol import ProtocolError
+from drivers.serial.protocol import AXIS_CLOSED_LOOP, AXIS_IDLE, ProtocolError
 from drivers.serial.sim import SimulatedSerialDrive
 
 
@@ -56,7 +59,13 @@ def test_silent_controller_goes_offline_and_comes_back(ticks_never_wait, loop, s
     serial_sim.silent = True
     durations = loop.until(serial_drive, lambda: serial_drive.state is DriveState.OFFLINE, 3.0)
     assert serial_drive.state is DriveState.OFFLINE and serial_drive.actual_velocity == 0.0
+    assert serial_drive.wanted_state is WantedState.DISABLED and serial_drive.velocity_command == 0.0
     serial_sim.silent = False
+    durations += loop.until_back_disabled(serial_drive)  # not re-enabled on its own
+    # The controller, which never stopped, was told to idle at zero on the way back.
+    assert serial_sim.axis_state[0] == AXIS_IDLE and serial_sim.command_turns_s[0] == 0.0
+    serial_drive.enable()
+    serial_drive.set_velocity(300.0)
     durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 300.0), 5.0)
     assert at_speed(serial_drive, 300.0)
     ticks_never_wait(durations)
@@ -76,8 +85,12 @@ def test_vanished_port_is_reopened_in_the_background(ticks_never_wait, loop, ser
     assert "odrive" in serial_drive.diagnostics()["last_error"]
 
     serial_pair.start()
-    with SimulatedSerialDrive(serial_pair.device_end):
-        durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 10.0)
+    with SimulatedSerialDrive(serial_pair.device_end) as restarted:
+        durations += loop.until_back_disabled(serial_drive)  # not re-enabled on its own
+        assert restarted.axis_state[0] == AXIS_IDLE and restarted.command_turns_s[0] == 0.0
+        serial_drive.enable()
+        serial_drive.set_velocity(450.0)
+        durations += loop.until(serial_drive, lambda: at_speed(serial_drive, 450.0), 5.0)
         assert at_speed(serial_drive, 450.0)
         assert serial_drive.diagnostics()["reopens"] >= 1
         ticks_never_wait(durations)
@@ -108,3 +121,43 @@ def test_bad_settings_name_the_field() -> None:
         SerialDriveSettings.from_mapping({"port": "/dev/x", "motor": 3}, "cart.toml [drives.right]")
     with pytest.raises(ConfigError, match="port: required"):
         SerialDriveSettings.from_mapping({}, "cart.toml [drives.right]")
+
+
+def test_lost_drive_forgets_its_commands_and_comes_back_disabled_until_enabled(
+    ticks_never_wait, loop, serial_drive: SerialDrive, serial_sim: SimulatedSerialDrive,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    serial_drive.enable()
+    serial_drive.set_velocity(600.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 600.0), 5.0)
+    caplog.set_level(logging.WARNING, logger="ladder.drivers.serial")
+    serial_sim.silent = True  # it still hears and obeys requests, but never answers
+    durations = loop.until(serial_drive, lambda: serial_drive.state is DriveState.OFFLINE, 3.0)
+    assert serial_drive.state is DriveState.OFFLINE
+    assert serial_drive.wanted_state is WantedState.DISABLED and serial_drive.velocity_command == 0.0
+    lost = [r.getMessage() for r in caplog.records if "forgotten" in r.getMessage()]
+    assert len(lost) == 1 and "'odrive' lost (link down: odrive: no answer" in lost[0]
+
+    # While it is offline the exchanges go on, carrying idle at zero only.
+    durations += loop.until(serial_drive, lambda: serial_sim.axis_state[0] == AXIS_IDLE, 3.0)
+    durations += loop.until(serial_drive, lambda: False, 0.3)
+    assert serial_drive.state is DriveState.OFFLINE and serial_sim.axis_state[0] == AXIS_IDLE
+    assert set(list(serial_sim.velocity_commands)[-3:]) == {(0, 0.0)}
+
+    serial_sim.silent = False
+    durations += loop.until_back_disabled(serial_drive)
+    assert serial_sim.axis_state[0] == AXIS_IDLE
+    ticks_never_wait(durations)
+
+    serial_drive.enable()
+    serial_drive.set_velocity(600.0)
+    loop.until(serial_drive, lambda: at_speed(serial_drive, 600.0), 5.0)
+    assert at_speed(serial_drive, 600.0)
+
+
+def test_set_velocity_refuses_non_finite_numbers(serial_drive: SerialDrive) -> None:
+    serial_drive.set_velocity(100.0)
+    for bad in (math.nan, math.inf, -math.inf, "100", True):
+        with pytest.raises(ValueError, match=r"drive 'odrive'.*finite number"):
+            serial_drive.set_velocity(bad)
+    assert serial_drive._command_rpm == 100.0  # unchanged by the refused values
