@@ -12,23 +12,40 @@ from typing import Any
 import pytest
 
 from carts.single_axis import SingleAxisCart, TractionSettings
-from drivers.base import Battery, Drive, DriveFault, DriveState, WantedState
+from drivers.base import Battery, CommandedDrive, DriveFault, DriveState, WantedState
 from ladder.testing import SteppedHost
 
 
-class ModelDrive(Drive):
-    """Velocity follows the command at ``acceleration_rpm_s`` per 20 ms write; no bus."""
+class ModelDrive(CommandedDrive):
+    """Velocity follows the command at ``acceleration_rpm_s`` per 20 ms write; no bus.
+
+    Like every driver it forgets its commands when it is lost (``online`` set False).
+    """
 
     name = "model"
 
     def __init__(self, acceleration_rpm_s: float = 6000.0) -> None:
+        super().__init__()
         self.step_rpm = acceleration_rpm_s * 0.02
-        self.wanted = WantedState.DISABLED
-        self.command = 0.0
         self.velocity = 0.0
         self.stuck = False
-        self.online = True
+        self._online = True
+        self.losses = 0
         self.closed = False
+
+    @property
+    def online(self) -> bool:
+        return self._online
+
+    @online.setter
+    def online(self, online: bool) -> None:
+        was_online, self._online = self._online, online
+        if self._watch_for_loss(was_online, "model taken offline"):
+            self.losses += 1
+
+    @property
+    def command(self) -> float:
+        return self._command_rpm
 
     def open(self) -> None: ...
     def read(self) -> None: ...
@@ -36,31 +53,18 @@ class ModelDrive(Drive):
     def write(self) -> None:
         if self.stuck:
             return
-        target = self.command if self.state is DriveState.ENABLED else 0.0
+        target = self.velocity_command if self.state is DriveState.ENABLED else 0.0
         self.velocity += max(-self.step_rpm, min(self.step_rpm, target - self.velocity))
 
     def close(self) -> None:
-        self.command, self.wanted, self.closed = 0.0, WantedState.DISABLED, True
-
-    def set_velocity(self, rpm: float) -> None:
-        self.command = rpm
-
-    def enable(self) -> None:
-        self.wanted = WantedState.ENABLED
-
-    def disable(self) -> None:
-        self.wanted = WantedState.DISABLED
-
-    def quick_stop(self) -> None:
-        self.wanted = WantedState.QUICK_STOP
-
-    def reset_fault(self) -> None: ...
+        self._forget_commands()
+        self.closed = True
 
     @property
     def state(self) -> DriveState:
-        if not self.online:
+        if not self._online:
             return DriveState.OFFLINE
-        return DriveState.ENABLED if self.wanted is WantedState.ENABLED else DriveState.DISABLED
+        return DriveState.ENABLED if self._wanted is WantedState.ENABLED else DriveState.DISABLED
 
     @property
     def actual_velocity(self) -> float:
@@ -144,8 +148,11 @@ def test_a_lost_drive_stops_the_cart_until_it_is_back(host):
     assert host.cart.stop_reason == "drive model offline"
     assert host.cart.drive.command == 0.0
     assert any("cart stopped" in toast for toast in host.toasts.recent())
+    assert host.cart.drive.losses == 1  # the drive forgot its commands once
     host.cart.drive.online = True
+    # Back DISABLED; the cart's own logic (enabled is true) asks for enable() and ramps from zero.
     host.advance(2000)
+    assert host.cart.drive.wanted_state is WantedState.ENABLED
     assert host.cart.stop_reason == "" and host.cart.speed == pytest.approx(0.5, abs=0.01)
 
 
@@ -172,4 +179,4 @@ def test_shutdown_zeroes_and_closes_the_drive(host):
     host.advance(1000)
     drive = host.cart.drive
     host.stop()
-    assert drive.closed and drive.command == 0.0 and drive.wanted is WantedState.DISABLED
+    assert drive.closed and drive.command == 0.0 and drive.wanted_state is WantedState.DISABLED
