@@ -34,7 +34,8 @@ def test_drive_to_speed_exceptions_and_restart_against_pymodbus_simulator(ticks_
         durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
         assert drive.state is DriveState.OFFLINE and drive.diagnostics()["link_errors"] >= 1
         pymodbus_simulator.start()
-        durations += loop.reach_speed(drive, -400.0, seconds=10.0)
+        durations += loop.until_back_disabled(drive)  # not re-enabled on its own
+        durations += loop.reach_speed(drive, -400.0)  # enable() again
         assert drive.actual_velocity == pytest.approx(-400.0, abs=0.01)
         assert drive.diagnostics()["reconnects"] >= 1
         ticks_never_wait(durations)
