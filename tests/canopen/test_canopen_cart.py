@@ -39,7 +39,16 @@ from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
 from drivers.canopen.sim import SimulatedCia402Drive, Simulation
 from drivers.config import settings_from_mapping
 from drivers.testing import time_factor
-from ladder import CartDefinition, CartHost, CartInitError, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
+from ladder import (
+    CartDefinition,
+    CartHost,
+    CartInitError,
+    LadderLogic,
+    lower_io,
+    monitor,
+    upper_io,
+    use_ladder_logic,
+)
 
 FACTOR = time_factor()
 TIMING_IS_JUDGED = FACTOR == 1  # only on a normal host, never in the emulated VM
@@ -53,7 +62,7 @@ NODE = 4
 
 
 class CanOpenTestCart(CartDefinition):
-    """One CiA 402 drive on a 50 Hz control loop; commands arrive as upper IO."""
+    """One CiA 402 drive on a control loop (50 Hz at time factor 1); commands arrive as upper IO."""
 
     rpm_command = upper_io(0.0)
     request = upper_io(("disable", 0))  # (what, sequence): a new tuple is a new request
@@ -164,9 +173,11 @@ class Scenario:
         self.wait_for(lambda: self.cart.ticks >= target, 1 + 0.1 * count, f"{count} control ticks")
 
     def reached(self, rpm: float) -> Callable[[], bool]:
+        """A condition: the cart's actual velocity is within 5 rpm of ``rpm``."""
         return lambda: abs(self.cart.rpm_actual - rpm) <= 5.0
 
     def describe(self) -> str:
+        """Where the cart, the simulated drive and the control loop are, for a failure message."""
         cart, sim = self.cart, self.sim
         diagnostics = cart.drive.diagnostics()
         diagnostics.pop("bus", None)
@@ -184,6 +195,7 @@ class Scenario:
         )
 
     def loop_summary(self) -> str:
+        """The control loop's tick count, overruns, lateness and duration."""
         loop = self.host.stats()["Control"]
         return (
             f"Control loop at {loop.interval_ms:g} ms (time factor {FACTOR:g}): {loop.ticks} ticks, "
