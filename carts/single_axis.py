@@ -177,8 +177,11 @@ class SingleAxisCart(CartDefinition):
             if battery is None:
                 return
             battery.read()
+            # Called every tick, so the watch re-arms when the battery reports again.
+            self.trigger_once(
+                not battery.online, 2000, lambda: cart.toast("battery not reporting", level="warning")
+            )
             if not battery.online:
-                self.trigger_once(True, 2000, lambda: cart.toast("battery not reporting", level="warning"))
                 return
             cart.state_of_charge = battery.state_of_charge
             cart.battery_voltage = battery.voltage

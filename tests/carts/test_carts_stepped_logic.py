@@ -180,3 +180,19 @@ def test_shutdown_zeroes_and_closes_the_drive(host):
     drive = host.cart.drive
     host.stop()
     assert drive.closed and drive.command == 0.0 and drive.wanted_state is WantedState.DISABLED
+
+
+def test_battery_silence_is_toasted_after_two_seconds_on_every_outage(host):
+    def silent_toasts() -> int:
+        return sum(toast.count for toast in host.toasts.recent() if toast == "battery not reporting")
+
+    host.cart.battery.online = False
+    host.advance(1800)
+    assert silent_toasts() == 0
+    host.advance(400)
+    assert silent_toasts() == 1
+    host.cart.battery.online = True
+    host.advance(1000)
+    host.cart.battery.online = False  # a second outage is reported again
+    host.advance(2200)
+    assert silent_toasts() == 2
