@@ -188,6 +188,11 @@ class CommandedDrive(Drive):
             self._command_rpm = 0.0
             self._reset_requested = False
 
+    @property
+    def _reset_pending(self) -> bool:
+        """Whether a reset_fault() request waits to be sent (read only; see _take_reset_request)."""
+        return self._reset_requested
+
     def _take_reset_request(self) -> bool:
         """True once per reset_fault() call: the caller is sending the reset now."""
         with self._reset_lock:

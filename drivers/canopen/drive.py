@@ -105,6 +105,8 @@ def struct_code(object_dictionary: canopen.ObjectDictionary, index: int, who: st
 class Cia402Drive(CommandedDrive):
     """A CiA 402 velocity drive on a :class:`CanOpenNetwork` (implements :class:`Drive`)."""
 
+    _logger = logger
+
     def __init__(self, network: CanOpenNetwork, settings: Cia402DriveSettings) -> None:
         super().__init__()
         self.network = network
@@ -398,13 +400,14 @@ class Cia402Drive(CommandedDrive):
             return
         state = self._cia402_state
         controlword = int(
-            next_controlword(state, self._wanted, self._reset_requested, self._last_controlword)
+            next_controlword(state, self._wanted, self._reset_pending, self._last_controlword)
         )
-        if self._reset_requested and (
+        # The request stays pending until its rising edge goes out (or there is no fault left).
+        if self._reset_pending and (
             controlword == Controlword.FAULT_RESET
             or state not in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
         ):
-            self._reset_requested = False
+            self._take_reset_request()
         velocity = 0
         if self._wanted is WantedState.ENABLED:
             velocity = round(self._command_rpm * self.settings.velocity_units_per_rpm)
@@ -428,10 +431,9 @@ class Cia402Drive(CommandedDrive):
         self._offline_since = now
         self._offline_reason = reason
         self._state = DriveState.OFFLINE
-        self._forget_commands()
+        self._drive_lost(reason)
         self._cia402_state = None
         self._stats["lost"] += 1
-        logger.warning("%s lost: %s; command zeroed, wanted state DISABLED", self._who, reason)
         self._maybe_start_recovery(now)
 
     def _maybe_start_recovery(self, now: float) -> None:
