@@ -1,4 +1,5 @@
-"""Small pieces the reference carts share: ramps, speed conversions, a safe shutdown."""
+"""Small pieces the reference carts share: ramps, speed conversions, the battery watch, a safe
+shutdown."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ import logging
 import math
 import time
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 from drivers.base import Battery, Drive, DriveState
+from ladder import LadderLogic
 
 logger = logging.getLogger("ladder.carts")
 
@@ -34,6 +36,45 @@ def wheel_mps_to_motor_rpm(speed_mps: float, wheel_radius_m: float, gear_ratio: 
 def motor_rpm_to_wheel_mps(rpm: float, wheel_radius_m: float, gear_ratio: float) -> float:
     """Wheel rim speed for a motor shaft rpm, through the gearbox."""
     return rpm / gear_ratio / 60.0 * 2.0 * math.pi * wheel_radius_m
+
+
+class BatteryLimits(Protocol):
+    """The low-battery settings a cart's settings table carries."""
+
+    low_battery_percent: float
+    battery_recovered_percent: float
+    low_battery_delay_ms: float
+
+
+def watch_battery(loop: LadderLogic[Any], battery: Battery | None, limits: BatteryLimits) -> None:
+    """One tick of a cart's battery loop: read the pack, publish it, and keep ``low_battery``.
+
+    The cart (``loop.cart``) has the fields ``state_of_charge``, ``battery_voltage`` and
+    ``low_battery``. Low once below ``low_battery_percent`` for ``low_battery_delay_ms``; cleared
+    only at ``battery_recovered_percent`` (hysteresis). A battery silent for 2 s is toasted, once
+    per outage. Helper state is the loop's own, so several carts may share this function.
+    """
+    cart = loop.cart
+    if battery is None:
+        return
+    battery.read()
+    # Called every tick, so the watch re-arms when the battery reports again.
+    loop.trigger_once(
+        not battery.online, 2000, lambda: cart.toast("battery not reporting", level="warning")
+    )
+    if not battery.online:
+        return
+    cart.state_of_charge = battery.state_of_charge
+    cart.battery_voltage = battery.voltage
+    low_now = loop.mod_signal(
+        lambda: cart.state_of_charge < limits.low_battery_percent, limits.low_battery_delay_ms, 0
+    )
+    if low_now and not cart.low_battery:
+        cart.low_battery = True
+        cart.toast(f"battery low ({cart.state_of_charge:.0f} %): speed limited", level="warning")
+    elif cart.low_battery and cart.state_of_charge >= limits.battery_recovered_percent:
+        cart.low_battery = False
+        cart.toast(f"battery recovered ({cart.state_of_charge:.0f} %): full speed")
 
 
 def stop_and_close(

@@ -26,6 +26,7 @@ from carts.common import (
     motor_rpm_to_wheel_mps,
     ramp,
     stop_and_close,
+    watch_battery,
     wheel_mps_to_motor_rpm,
 )
 from drivers.base import Drive, DriveState
@@ -172,28 +173,7 @@ class SingleAxisCart(CartDefinition):
     @use_ladder_logic(interval_ms=200)
     class Battery(LadderLogic["SingleAxisCart"]):
         def operation(self, iteration: int) -> None:
-            cart = self.cart
-            battery = cart.battery
-            if battery is None:
-                return
-            battery.read()
-            # Called every tick, so the watch re-arms when the battery reports again.
-            self.trigger_once(
-                not battery.online, 2000, lambda: cart.toast("battery not reporting", level="warning")
-            )
-            if not battery.online:
-                return
-            cart.state_of_charge = battery.state_of_charge
-            cart.battery_voltage = battery.voltage
-            traction = cart.traction
-            low_now = self.mod_signal(lambda: cart.state_of_charge < traction.low_battery_percent,
-                                      traction.low_battery_delay_ms, 0)
-            if low_now and not cart.low_battery:
-                cart.low_battery = True
-                cart.toast(f"battery low ({cart.state_of_charge:.0f} %): speed limited", level="warning")
-            elif cart.low_battery and cart.state_of_charge >= traction.battery_recovered_percent:
-                cart.low_battery = False
-                cart.toast(f"battery recovered ({cart.state_of_charge:.0f} %): full speed")
+            watch_battery(self, self.cart.battery, self.cart.traction)
 
     @use_ladder_logic(interval_ms=1000)
     class Diagnostics(LadderLogic["SingleAxisCart"]):
