@@ -319,7 +319,7 @@ def test_cart_enables_drives_stops_faults_and_survives_heartbeat_loss(bus, simul
         wait_for(lambda: any("offline" in text for text in scenario.toasts), 2, "the OFFLINE toast")
         sim.resume_heartbeat()
         wait_for(lambda: cart.drive_state is DriveState.DISABLED, 5, "back DISABLED")
-        recovered_at = len(cart.events())
+        recovered_at = len(cart.events("state"))
         scenario.wait_ticks(10)  # it must stay DISABLED until asked
         assert cart.drive_state is DriveState.DISABLED
         assert [e for e in cart.events("state")[recovered_at:] if e[3] is not DriveState.DISABLED] == []
