@@ -70,6 +70,9 @@ def test_canopen_master_and_local_node_slave_exchange_nmt_sdo_and_sync_pdos(
     network.connect()
     try:
         node = network.add_node(NODE_ID, slave_peer_module.build_object_dictionary())
+        # canopen tries an SDO once, 0.3 s by default: in the emulated VM the first answer from a
+        # freshly booted peer took ~0.5 s, so the wait scales like every other one here.
+        node.sdo.RESPONSE_TIMEOUT = node.sdo.RESPONSE_TIMEOUT * time_factor()
         states: queue.Queue[int] = queue.Queue()
         node.nmt.add_heartbeat_callback(states.put)
 
