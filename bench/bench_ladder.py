@@ -14,6 +14,7 @@ bare loop's, and the cost of one tick's bookkeeping measured without sleeping.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import threading
 import time
@@ -184,6 +185,18 @@ def main() -> None:
         print(f"  switch interval {switch_interval * 1000:g} ms")
         for name, samples in results.items():
             print(f"    {name:<12} {percentiles(samples)}")
+
+    print("\nhost overhead per tick, no-op operation: thread CPU per tick, median of 5 alternating")
+    print("runs of 2000 ticks at 1 kHz each (single runs vary by +-20 us on this machine)")
+    bare_cpus, host_cpus = [], []
+    for _ in range(5):
+        bare_cpus.append(bare_loop(0.001, 2000)[1])
+        host_cpus.append(host_loop(1, 2000)[1])
+    bare_median, host_median = statistics.median(bare_cpus), statistics.median(host_cpus)
+    print(
+        f"  bare {bare_median * 1e6:.1f} us, host {host_median * 1e6:.1f} us, "
+        f"overhead {(host_median - bare_median) * 1e6:.1f} us"
+    )
 
     per_tick = bookkeeping_per_tick()
     print(f"\nhost bookkeeping per tick (no sleep, no-op operation): {per_tick * 1e6:.2f} us")
