@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import enum
-import importlib
 import json
 import logging
 import os
@@ -21,26 +20,26 @@ from ladder.configfile import read_toml
 from ladder.errors import CartInitError, LadderError
 from ladder.fields import FieldKind, fields_of
 from ladder.host import CartHost
-from ladder.plugins import PluginError, apply_loop_overrides, load_cart_class, packaged_configs
+from ladder.plugins import (
+    BENCH_GROUP,
+    SIMULATOR_GROUP,
+    PluginError,
+    apply_loop_overrides,
+    load_cart_class,
+    load_registered,
+    packaged_configs,
+    registered,
+)
 from ladder.stats import LoopState
 
 logger = logging.getLogger("ladder.cli")
 
-EXAMPLE_CART = "carts.example:ExampleCart"
 #: What ``ladder bench`` runs with no arguments: the differential-drive cart on its bench config.
 DEFAULT_BENCH_CART = "diff_drive"
 #: Libraries whose INFO records are kept out of the cart's log unless --log-level debug.
 NOISY_LIBRARIES = ("canopen", "can", "pymodbus")
 #: Config tables the command consumes itself; the cart never sees them.
 COMMAND_TABLES = ("loops", "bench")
-#: The plugin module that starts a bench config's simulated peers (the runtime knows no buses).
-BENCH_PEERS_MODULE = "carts.bench"
-#: ``ladder sim KIND``: the simulated peers' own command lines, by kind.
-SIMULATOR_MODULES = {
-    "canopen": "drivers.canopen.sim",
-    "modbus": "drivers.modbus.sim",
-    "serial": "drivers.serial.sim",
-}
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -137,10 +136,7 @@ def _start_bench_peers(run: CartRun) -> tuple[Any, Any]:
     """Start the simulators a bench config names (the ``carts.bench`` plugin), or (None, None)."""
     if run.bench_table is None:
         return None, None
-    try:
-        bench_module = importlib.import_module(BENCH_PEERS_MODULE)
-    except ImportError as error:
-        raise LadderError(f"{run.source}: [bench] needs {BENCH_PEERS_MODULE!r}: {error}") from error
+    bench_module = load_registered(BENCH_GROUP, "peers", f"{run.source}: [bench]")
     try:
         return bench_module.start_bench(run.bench_table, run.config or {}, run.source)
     except ValueError as error:
@@ -358,15 +354,11 @@ def command_bench(arguments: argparse.Namespace) -> int:
 
 
 def command_sim(arguments: argparse.Namespace) -> int:
-    module_name = SIMULATOR_MODULES[arguments.kind]
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as error:
-        raise LadderError(f"simulator {arguments.kind!r}: cannot import {module_name!r}: {error}") from error
+    simulator_main = load_registered(SIMULATOR_GROUP, arguments.kind, f"simulator {arguments.kind!r}")
     rest = list(arguments.arguments)
     if rest[:1] == ["--"]:
         rest = rest[1:]
-    return int(module.main(rest) or 0)
+    return int(simulator_main(rest) or 0)
 
 
 def _check_one_config(cart_class: type, target: str, path: str) -> None:
@@ -375,8 +367,8 @@ def _check_one_config(cart_class: type, target: str, path: str) -> None:
         run.check_config(run.config)
         print(f"config {path}: ok")
     else:
+        bench_module = load_registered(BENCH_GROUP, "peers", f"{run.source}: [bench]")
         try:
-            bench_module = importlib.import_module(BENCH_PEERS_MODULE)
             settings = bench_module.read_bench_settings(run.bench_table, run.source)
             stand_ins = bench_module.expected_values(settings)
             config = bench_module.substitute(run.config or {}, stand_ins, run.source)
@@ -466,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sim", help="run one simulated drive or battery standalone (for HIL against a controller)",
         description="Runs the simulated peer's own command line; `ladder sim KIND --help` lists its options.",
     )
-    sim.add_argument("kind", choices=sorted(SIMULATOR_MODULES))
+    sim.add_argument("kind", choices=sorted(registered(SIMULATOR_GROUP)))
     sim.add_argument("arguments", nargs=argparse.REMAINDER, help="the simulator's options")
     sim.set_defaults(handler=command_sim)
     return parser

@@ -1,5 +1,10 @@
 """Finding a cart plugin from a command line: ``package.module:Class``, ``path/file.py:Class``, or
-a short name (``diff_drive``) for a module of the ``carts`` package.
+a short name (``diff_drive``) that an installed package registered.
+
+Packages register what the command can name through entry points in their ``pyproject.toml``,
+so the runtime imports no cart or driver by name of its own: ``ladder.carts`` (short name ->
+``module:Class``), ``ladder.simulators`` (``ladder sim KIND`` -> a ``main(argv)``) and
+``ladder.bench`` (``peers`` -> the module that starts a bench config's simulated peers).
 
 Also: the configs shipped beside a cart (``<package>/configs/<module>.<variant>.toml``) and the
 ``[loops]`` table of a config, which overrides loop parameters where a deployment needs another
@@ -11,6 +16,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
+from importlib.metadata import EntryPoint, entry_points
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -19,8 +25,9 @@ from ladder.cart import CartDefinition, discover_loops
 from ladder.errors import LadderError
 from ladder.parameters import PARAMETERS_ATTRIBUTE, LoopParameters, use_ladder_logic
 
-#: The package whose modules can be named by their short name on the command line.
-SHORT_NAME_PACKAGE = "carts"
+CART_GROUP = "ladder.carts"
+SIMULATOR_GROUP = "ladder.simulators"
+BENCH_GROUP = "ladder.bench"
 #: Loop parameters a config's ``[loops.<Loop>]`` table may override.
 OVERRIDABLE_PARAMETERS = ("interval_ms", "resume_retry_delay", "timeout_interval", "overrun", "realtime")
 
@@ -35,10 +42,12 @@ def load_cart_class(target: str) -> type[CartDefinition]:
     ``target`` is ``module:Class``, ``path/to/file.py:Class``, or a module alone when it declares
     exactly one cart; a bare name that is no importable module is looked up in ``carts``.
     """
+    short_names = registered(CART_GROUP)
+    if target in short_names:
+        target = short_names[target].value
     module_name, _, class_name = target.partition(":")
     if not module_name:
         raise PluginError(f"cart {target!r}: expected module:Class or path/file.py:Class")
-    module_name = _resolve_short_name(module_name)
     try:
         if module_name.endswith(".py") or "/" in module_name:
             path = Path(module_name)
@@ -85,21 +94,21 @@ def load_cart_class(target: str) -> type[CartDefinition]:
     return cart_class
 
 
-def _resolve_short_name(module_name: str) -> str:
-    if "." in module_name or "/" in module_name or module_name.endswith(".py"):
-        return module_name
+def registered(group: str) -> dict[str, EntryPoint]:
+    """The entry points installed packages registered in ``group``, by name."""
+    return {entry.name: entry for entry in entry_points(group=group)}
+
+
+def load_registered(group: str, name: str, what: str) -> Any:
+    """Load entry point ``name`` of ``group``; a :class:`PluginError` saying what is missing."""
+    entry = registered(group).get(name)
+    if entry is None:
+        known = ", ".join(sorted(registered(group))) or "none"
+        raise PluginError(f"{what}: no {name!r} registered in entry point group {group!r} (registered: {known})")
     try:
-        if importlib.util.find_spec(module_name) is not None:
-            return module_name
-    except (ImportError, ValueError):
-        pass
-    candidate = f"{SHORT_NAME_PACKAGE}.{module_name}"
-    try:
-        if importlib.util.find_spec(candidate) is not None:
-            return candidate
-    except (ImportError, ValueError):
-        pass
-    return module_name
+        return entry.load()
+    except Exception as error:
+        raise PluginError(f"{what}: loading {entry.value!r} raised {type(error).__name__}: {error}") from error
 
 
 def packaged_configs(cart_class: type) -> dict[str, Path]:
