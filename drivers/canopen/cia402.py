@@ -39,6 +39,10 @@ FAULT_RESET_BIT = 0x0080
 TARGET_REACHED_BIT = 0x0400
 REMOTE_BIT = 0x0200
 VOLTAGE_ENABLED_BIT = 0x0010
+# Profile position mode (CiA 402 part 2, 0x6040 / 0x6041 "operation mode specific" bits).
+NEW_SETPOINT_BIT = 0x0010  # controlword: a rising edge hands the drive 0x607A
+CHANGE_SET_IMMEDIATELY_BIT = 0x0020  # controlword: the new set-point replaces the running one
+SETPOINT_ACKNOWLEDGE_BIT = 0x1000  # statusword: the drive took the set-point
 
 # (mask, value) pairs from the statusword table of CiA 402 part 2.
 _STATUSWORD_PATTERNS: tuple[tuple[int, int, Cia402State], ...] = (

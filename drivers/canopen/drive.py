@@ -1,4 +1,4 @@
-"""A CiA 402 drive in profile velocity mode, driven tick by tick over SYNC-triggered PDOs.
+"""A CiA 402 drive in profile velocity (or position / torque) mode, driven tick by tick over PDOs.
 
 ``open()`` (may block): NMT reset communication, wait for the boot-up (else
 :class:`~drivers.base.DriveNotFoundError` naming the node), SDO configuration (producer heartbeat
@@ -18,6 +18,13 @@ communication, configures and starts it again; it comes back DISABLED and is ena
 when the host asks. An EMCY becomes the :class:`~drivers.base.DriveFault` (code and text) shown
 while the drive is in FAULT. Send errors are swallowed and counted (see the network module): they
 never raise out of ``write()``.
+
+Modes (``mode_of_operation``): velocity is the default and the path described above. In profile
+position mode the RPDO carries 0x607A instead of 0x60FF and the TPDO 0x6064 instead of 0x606C; a
+new target goes to the drive through the set-point handshake (controlword bit 4 up, wait for
+statusword bit 12, bit 4 down), one step per ``write()``. In profile torque mode they carry 0x6071
+and 0x6077 (per mille of rated torque). In both, velocity actual 0x606C goes on the next TPDO
+(``tpdo_number + 1``) when the EDS has it, so ``actual_velocity`` stays available.
 
 Objects are looked up by index only, so any CiA 402 EDS with the standard objects works.
 """
@@ -44,6 +51,10 @@ from drivers.base import (
     WantedState,
 )
 from drivers.canopen.cia402 import (
+    CHANGE_SET_IMMEDIATELY_BIT,
+    NEW_SETPOINT_BIT,
+    SETPOINT_ACKNOWLEDGE_BIT,
+    TARGET_REACHED_BIT,
     Cia402State,
     Controlword,
     decode_statusword,
@@ -61,7 +72,7 @@ from drivers.canopen.network import (
     pdo_entry,
     sdo_download,
 )
-from drivers.canopen.settings import Cia402DriveSettings
+from drivers.canopen.settings import Cia402DriveSettings, OperatingMode
 
 logger = logging.getLogger("ladder.drivers.canopen.drive")
 
@@ -69,11 +80,39 @@ CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
 MODES_OF_OPERATION = 0x6060
 MODES_OF_OPERATION_DISPLAY = 0x6061
+POSITION_ACTUAL = 0x6064
 VELOCITY_ACTUAL = 0x606C
+TARGET_TORQUE = 0x6071
+TORQUE_ACTUAL = 0x6077
+TARGET_POSITION = 0x607A
 TARGET_VELOCITY = 0x60FF
 CONSUMER_HEARTBEAT = 0x1016
 PRODUCER_HEARTBEAT = 0x1017
 REQUIRED_OBJECTS = (CONTROLWORD, STATUSWORD, TARGET_VELOCITY, VELOCITY_ACTUAL, PRODUCER_HEARTBEAT)
+
+#: Per mode: the RPDO's target object, the TPDO's actual-value object, the objects the EDS must have.
+MODE_OBJECTS: dict[OperatingMode, tuple[int, int, tuple[int, ...]]] = {
+    OperatingMode.VELOCITY: (TARGET_VELOCITY, VELOCITY_ACTUAL, REQUIRED_OBJECTS),
+    OperatingMode.POSITION: (
+        TARGET_POSITION,
+        POSITION_ACTUAL,
+        (CONTROLWORD, STATUSWORD, TARGET_POSITION, POSITION_ACTUAL, MODES_OF_OPERATION, PRODUCER_HEARTBEAT),
+    ),
+    OperatingMode.TORQUE: (
+        TARGET_TORQUE,
+        TORQUE_ACTUAL,
+        (CONTROLWORD, STATUSWORD, TARGET_TORQUE, TORQUE_ACTUAL, MODES_OF_OPERATION, PRODUCER_HEARTBEAT),
+    ),
+}
+
+_INTEGER_RANGES = {
+    "b": (-0x80, 0x7F), "h": (-0x8000, 0x7FFF), "i": (-0x8000_0000, 0x7FFF_FFFF),
+    "B": (0, 0xFF), "H": (0, 0xFFFF), "I": (0, 0xFFFF_FFFF),
+}
+
+
+class WrongModeError(DriverError, ValueError):
+    """A command or reading that belongs to another CiA 402 mode than the drive is set up for."""
 
 _STRUCT_CODES = {
     od_types.INTEGER8: "b",
@@ -103,7 +142,12 @@ def struct_code(object_dictionary: canopen.ObjectDictionary, index: int, who: st
 
 
 class Cia402Drive(CommandedDrive):
-    """A CiA 402 velocity drive on a :class:`CanOpenNetwork` (implements :class:`Drive`)."""
+    """A CiA 402 drive on a :class:`CanOpenNetwork` (implements :class:`Drive`).
+
+    Velocity mode by default; position and torque modes add :meth:`set_target_position`,
+    :meth:`set_target_torque`, :attr:`actual_position`, :attr:`actual_torque` and
+    :attr:`target_reached`, each refused with :class:`WrongModeError` in another mode.
+    """
 
     _logger = logger
 
@@ -113,6 +157,21 @@ class Cia402Drive(CommandedDrive):
         self.settings = settings
         self.name = settings.display_name
         self._who = f"CiA 402 drive '{self.name}' (node {settings.node_id})"
+        try:
+            self._mode = settings.operating_mode
+        except ValueError as error:
+            raise DriverError(f"{self._who}: mode_of_operation: {error}") from None
+        self._target_object, self._actual_object, self._required_objects = MODE_OBJECTS[self._mode]
+        # The standard's data type until open() reads the EDS's (0x6071 is INTEGER16).
+        self._target_range = _INTEGER_RANGES["h" if self._mode is OperatingMode.TORQUE else "i"]
+        self._actual_value = 0  # the mode's actual value (velocity, position or torque), native units
+        self._position_command = 0
+        self._setpoint_new = False  # a target position waits for its rising edge of bit 4
+        self._setpoint_in_flight: int | None = None  # sent with bit 4 up, not yet acknowledged
+        self._acknowledged_position: int | None = None
+        self._torque_command = 0
+        self._velocity_tpdo: struct.Struct | None = None  # velocity actual beside position/torque
+        self._latest_velocity_tpdo: tuple[bytes, float] | None = None
         self._node: canopen.RemoteNode | None = None
         self._watch: Any = None
         self._opened = False
@@ -157,6 +216,10 @@ class Cia402Drive(CommandedDrive):
         self._node = node
         self._watch = self.network.watch(settings.node_id)
         self.network.subscribe(self._tpdo_cob_id, self._on_tpdo, f"TPDO of {self.name}")
+        if self._velocity_tpdo is not None:
+            self.network.subscribe(
+                self._velocity_tpdo_cob_id, self._on_velocity_tpdo, f"velocity TPDO of {self.name}"
+            )
         self._boot_and_configure()
         now = time.monotonic()
         self._online = True
@@ -167,7 +230,7 @@ class Cia402Drive(CommandedDrive):
         logger.info("%s open on %s", self._who, self.network.description)
 
     def _check_objects(self, object_dictionary: canopen.ObjectDictionary) -> None:
-        missing = [index for index in REQUIRED_OBJECTS if index not in object_dictionary]
+        missing = [index for index in self._required_objects if index not in object_dictionary]
         pdo = [
             0x1400 + self.settings.rpdo_number - 1,
             0x1600 + self.settings.rpdo_number - 1,
@@ -179,18 +242,29 @@ class Cia402Drive(CommandedDrive):
             names = ", ".join(f"0x{index:04X}" for index in missing)
             raise DriverError(
                 f"{self._who}: EDS {self.settings.eds!r} lacks required object(s) {names}"
+                f" for {self._mode.value} mode"
             )
 
     def _build_pdo_layouts(self, object_dictionary: canopen.ObjectDictionary) -> None:
         who = self._who
         self._rpdo_has_mode = MODES_OF_OPERATION in object_dictionary
         self._tpdo_has_mode = MODES_OF_OPERATION_DISPLAY in object_dictionary
-        rpdo_objects = [CONTROLWORD, TARGET_VELOCITY] + (
+        rpdo_objects = [CONTROLWORD, self._target_object] + (
             [MODES_OF_OPERATION] if self._rpdo_has_mode else []
         )
-        tpdo_objects = [STATUSWORD, VELOCITY_ACTUAL] + (
+        tpdo_objects = [STATUSWORD, self._actual_object] + (
             [MODES_OF_OPERATION_DISPLAY] if self._tpdo_has_mode else []
         )
+        self._target_range = _INTEGER_RANGES[struct_code(object_dictionary, self._target_object, who)]
+        number = self.settings.tpdo_number + 1
+        if (
+            self._mode is not OperatingMode.VELOCITY
+            and number <= 4
+            and VELOCITY_ACTUAL in object_dictionary
+            and 0x1800 + number - 1 in object_dictionary
+            and 0x1A00 + number - 1 in object_dictionary
+        ):
+            self._velocity_tpdo = struct.Struct("<" + struct_code(object_dictionary, VELOCITY_ACTUAL, who))
         self._rpdo_entries = [pdo_entry(object_dictionary, index) for index in rpdo_objects]
         self._tpdo_entries = [pdo_entry(object_dictionary, index) for index in tpdo_objects]
         self._rpdo = struct.Struct(
@@ -208,6 +282,10 @@ class Cia402Drive(CommandedDrive):
     @property
     def _tpdo_cob_id(self) -> int:
         return 0x180 + 0x100 * (self.settings.tpdo_number - 1) + self.settings.node_id
+
+    @property
+    def _velocity_tpdo_cob_id(self) -> int:
+        return 0x180 + 0x100 * self.settings.tpdo_number + self.settings.node_id
 
     def _boot_and_configure(self) -> None:
         """Reset communication, wait for boot-up, configure, start; blocks (never in a tick)."""
@@ -252,7 +330,7 @@ class Cia402Drive(CommandedDrive):
         elif settings.controller_heartbeat_timeout_ms:
             logger.info("%s: no consumer heartbeat (0x1016) set; the drive will not watch us", who)
         if self._rpdo_has_mode:
-            sdo_download(node, MODES_OF_OPERATION, 0, struct.pack("<b", settings.mode_of_operation), who)
+            sdo_download(node, MODES_OF_OPERATION, 0, struct.pack("<b", settings.mode_number), who)
         synchronous = 1
         configure_pdo(
             node,
@@ -272,6 +350,17 @@ class Cia402Drive(CommandedDrive):
             self._tpdo_entries,
             who,
         )
+        if self._velocity_tpdo is not None:
+            number = settings.tpdo_number + 1
+            configure_pdo(
+                node,
+                0x1800 + number - 1,
+                0x1A00 + number - 1,
+                self._velocity_tpdo_cob_id,
+                synchronous,
+                [pdo_entry(object_dictionary, VELOCITY_ACTUAL)],
+                who,
+            )
 
     def close(self) -> None:
         """Zero the command, disable (bounded by ``close_timeout_s``), stop the drive's PDOs."""
@@ -313,6 +402,9 @@ class Cia402Drive(CommandedDrive):
         self._stats["tpdo_received"] += 1
         self._tpdo_received.set()
 
+    def _on_velocity_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._latest_velocity_tpdo = (bytes(data), time.monotonic())
+
     # -- per tick -------------------------------------------------------------------------------
 
     def read(self) -> None:
@@ -343,9 +435,19 @@ class Cia402Drive(CommandedDrive):
                 self._stats["short_tpdo"] += 1
             else:
                 self._statusword = values[0]
-                self._actual_rpm = values[1] / self.settings.velocity_units_per_rpm
+                self._actual_value = values[1]
+                if self._mode is OperatingMode.VELOCITY:
+                    self._actual_rpm = values[1] / self.settings.velocity_units_per_rpm
                 self._mode_display = values[2] if self._tpdo_has_mode else None
                 self._cia402_state = decode_statusword(self._statusword)
+        velocity = self._latest_velocity_tpdo
+        if (
+            velocity is not None
+            and velocity[1] >= self._online_since
+            and len(velocity[0]) >= self._velocity_tpdo.size
+        ):
+            (raw,) = self._velocity_tpdo.unpack(velocity[0][: self._velocity_tpdo.size])
+            self._actual_rpm = raw / self.settings.velocity_units_per_rpm
         self._state = reduce_state(self._cia402_state, self._wanted)
         if self._state is DriveState.FAULT:
             if self._fault is None:
@@ -408,16 +510,44 @@ class Cia402Drive(CommandedDrive):
             or state not in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
         ):
             self._take_reset_request()
-        velocity = 0
-        if self._wanted is WantedState.ENABLED:
-            velocity = round(self._command_rpm * self.settings.velocity_units_per_rpm)
-        self._send_rpdo(controlword, velocity)
+        if self._mode is OperatingMode.POSITION:
+            controlword, target = self._position_step(state, controlword)
+        elif self._mode is OperatingMode.TORQUE:
+            target = self._torque_command if self._wanted is WantedState.ENABLED else 0
+        else:
+            target = 0
+            if self._wanted is WantedState.ENABLED:
+                target = round(self._command_rpm * self.settings.velocity_units_per_rpm)
+        self._send_rpdo(controlword, target)
 
-    def _send_rpdo(self, controlword: int, velocity: int) -> None:
-        velocity = max(-0x8000_0000, min(0x7FFF_FFFF, velocity))
-        values: tuple[int, ...] = (controlword, velocity)
+    def _position_step(self, state: Cia402State | None, controlword: int) -> tuple[int, int]:
+        """One step of the set-point handshake: the controlword with bits 4/5, and 0x607A."""
+        if state is not Cia402State.OPERATION_ENABLED or controlword != Controlword.ENABLE_OPERATION:
+            if self._setpoint_in_flight is not None:
+                self._setpoint_new = True  # it may not have been taken: hand it over again
+                self._setpoint_in_flight = None
+            return controlword, self._position_command
+        acknowledged = bool((self._statusword or 0) & SETPOINT_ACKNOWLEDGE_BIT)
+        controlword |= CHANGE_SET_IMMEDIATELY_BIT
+        in_flight = self._setpoint_in_flight
+        if in_flight is not None:
+            if not acknowledged:
+                return controlword | NEW_SETPOINT_BIT, in_flight
+            self._acknowledged_position = in_flight
+            self._setpoint_in_flight = None
+            return controlword, self._position_command
+        if self._setpoint_new and not acknowledged and not self._last_controlword & NEW_SETPOINT_BIT:
+            self._setpoint_new = False
+            self._setpoint_in_flight = self._position_command
+            return controlword | NEW_SETPOINT_BIT, self._position_command
+        return controlword, self._position_command
+
+    def _send_rpdo(self, controlword: int, target: int) -> None:
+        low, high = self._target_range
+        target = max(low, min(high, target))
+        values: tuple[int, ...] = (controlword, target)
         if self._rpdo_has_mode:
-            values += (self.settings.mode_of_operation,)
+            values += (self.settings.mode_number,)
         if self.network.send(self._rpdo_cob_id, self._rpdo.pack(*values)):
             self._stats["rpdo_sent"] += 1
             self._last_controlword = controlword
@@ -480,6 +610,49 @@ class Cia402Drive(CommandedDrive):
     def describe(self) -> str:
         return self._who
 
+    def _require_mode(self, mode: OperatingMode, what: str) -> None:
+        if self._mode is not mode:
+            raise WrongModeError(
+                f"{self._who}: {what} needs mode_of_operation {mode.value!r}; this drive is set "
+                f"up for {self._mode.value!r} (mode_of_operation = {self.settings.mode_of_operation!r})"
+            )
+
+    def _checked_integer(self, value: float, low: int, high: int, what: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{self._who}: {what} must be a finite number, got {value!r}")
+        rounded = round(value)
+        if not low <= rounded <= high:
+            raise ValueError(f"{self._who}: {what} must be {low}..{high}, got {value!r}")
+        return rounded
+
+    def set_velocity(self, rpm: float) -> None:
+        """Set the velocity command in motor rpm (velocity mode only), sent by the next ``write()``."""
+        self._require_mode(OperatingMode.VELOCITY, "set_velocity()")
+        super().set_velocity(rpm)
+
+    def set_target_position(self, counts: int) -> None:
+        """Move to ``counts`` (0x607A, absolute, in the drive's position units): position mode only.
+
+        The next ``write()`` calls hand it to the drive through the set-point handshake once the
+        drive is OPERATION ENABLED; a new target replaces the one being approached.
+        """
+        self._require_mode(OperatingMode.POSITION, "set_target_position()")
+        low, high = self._target_range
+        self._position_command = self._checked_integer(counts, low, high, "target position")
+        self._setpoint_new = True
+
+    def set_target_torque(self, per_mille: int) -> None:
+        """Set the torque command (0x6071, per mille of rated torque): torque mode only."""
+        self._require_mode(OperatingMode.TORQUE, "set_target_torque()")
+        low, high = self._target_range
+        self._torque_command = self._checked_integer(per_mille, low, high, "target torque")
+
+    def _forget_commands(self) -> None:
+        super()._forget_commands()
+        self._torque_command = 0
+        self._setpoint_new = False
+        self._setpoint_in_flight = None
+
     # -- state -----------------------------------------------------------------------------------
 
     @property
@@ -493,6 +666,40 @@ class Cia402Drive(CommandedDrive):
     @property
     def fault(self) -> DriveFault | None:
         return self._fault
+
+    @property
+    def operating_mode(self) -> OperatingMode:
+        """The mode the drive was set up for (``mode_of_operation``)."""
+        return self._mode
+
+    @property
+    def mode_display(self) -> int | None:
+        """0x6061 (the mode the drive says it runs) from the last TPDO, when mapped."""
+        return self._mode_display
+
+    @property
+    def actual_position(self) -> int:
+        """Position actual 0x6064 as of the last ``read()`` (position mode only)."""
+        self._require_mode(OperatingMode.POSITION, "actual_position")
+        return self._actual_value
+
+    @property
+    def actual_torque(self) -> int:
+        """Torque actual 0x6077 in per mille of rated torque as of the last ``read()`` (torque mode only)."""
+        self._require_mode(OperatingMode.TORQUE, "actual_torque")
+        return self._actual_value
+
+    @property
+    def target_reached(self) -> bool:
+        """The drive is OPERATION ENABLED at the last target handed over (position mode only)."""
+        self._require_mode(OperatingMode.POSITION, "target_reached")
+        return (
+            self._cia402_state is Cia402State.OPERATION_ENABLED
+            and not self._setpoint_new
+            and self._setpoint_in_flight is None
+            and self._acknowledged_position == self._position_command
+            and bool((self._statusword or 0) & TARGET_REACHED_BIT)
+        )
 
     @property
     def cia402_state(self) -> Cia402State | None:
@@ -510,6 +717,8 @@ class Cia402Drive(CommandedDrive):
             "statusword": self._statusword,
             "controlword": self._last_controlword,
             "nmt_state": watch.nmt_state if watch is not None else None,
+            "mode": self._mode.value,
+            "mode_display": self._mode_display,
             "heartbeat_age_s": None if last is None else time.monotonic() - last,
             "offline_reason": self._offline_reason,
             "recovering": self._recovery_thread is not None,

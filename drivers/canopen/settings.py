@@ -6,6 +6,7 @@ file passes its tables straight in.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 from importlib import resources
 from drivers.canbus import CanBusSettings
@@ -20,6 +21,25 @@ DRIVE_EDS = "cia402_velocity_drive.eds"
 BMS_EDS = "ladder_bms.eds"
 
 
+class OperatingMode(enum.Enum):
+    """The CiA 402 mode a drive runs in, which decides what its cyclic PDOs carry."""
+
+    VELOCITY = "velocity"  # target velocity 0x60FF, velocity actual 0x606C
+    POSITION = "position"  # target position 0x607A, position actual 0x6064, set-point handshake
+    TORQUE = "torque"  # target torque 0x6071, torque actual 0x6077 (per mille of rated torque)
+
+
+#: 0x6060 values accepted in ``mode_of_operation``, and the mode each selects.
+MODE_OF_NUMBER: dict[int, OperatingMode] = {
+    1: OperatingMode.POSITION,  # profile position
+    3: OperatingMode.VELOCITY,  # profile velocity
+    4: OperatingMode.TORQUE,  # profile torque
+    9: OperatingMode.VELOCITY,  # cyclic synchronous velocity (same objects as profile velocity)
+}
+#: The 0x6060 value written for a mode given by name.
+NUMBER_OF_MODE_NAME: dict[str, int] = {"position": 1, "velocity": 3, "torque": 4}
+
+
 class _RangeError(ValueError):
     def __init__(self, key: str, message: str) -> None:
         super().__init__(message)
@@ -29,6 +49,18 @@ class _RangeError(ValueError):
 def _check_node_id(key: str, value: int) -> None:
     if not 1 <= value <= 127:
         raise _RangeError(key, f"node id must be 1..127, got {value}")
+
+
+def _mode_number(mode: int | str) -> int:
+    if isinstance(mode, str) and mode in NUMBER_OF_MODE_NAME:
+        return NUMBER_OF_MODE_NAME[mode]
+    if isinstance(mode, int) and not isinstance(mode, bool) and mode in MODE_OF_NUMBER:
+        return mode
+    raise _RangeError(
+        "mode_of_operation",
+        "must be 3 or 'velocity' (profile velocity), 9 (cyclic synchronous velocity), "
+        f"1 or 'position' (profile position), 4 or 'torque' (profile torque); got {mode!r}",
+    )
 
 
 def _check_positive(key: str, value: float) -> None:
@@ -54,7 +86,7 @@ class CanOpenNetworkSettings:
 
 @dataclass(frozen=True)
 class Cia402DriveSettings:
-    """A CiA 402 drive in profile velocity mode on a :class:`CanOpenNetwork`."""
+    """A CiA 402 drive on a :class:`CanOpenNetwork`, in profile velocity mode unless told otherwise."""
 
     node_id: int
     name: str = ""  # empty: "node <id>"
@@ -63,7 +95,9 @@ class Cia402DriveSettings:
     heartbeat_timeout_ms: int | None = None  # None: 1.5 heartbeat periods
     controller_heartbeat_timeout_ms: int = 500  # written to the drive's 0x1016; 0: not watched
     velocity_units_per_rpm: float = 1.0  # 0x60FF / 0x606C units per motor rpm
-    mode_of_operation: int = 3  # 0x6060: 3 profile velocity (9 cyclic synchronous velocity)
+    # 0x6060: 3 or "velocity" (profile velocity; 9 cyclic synchronous velocity), 1 or "position"
+    # (profile position), 4 or "torque" (profile torque).
+    mode_of_operation: int | str = 3
     rpdo_number: int = 1  # which RPDO / TPDO (1..4) carry the cyclic data
     tpdo_number: int = 1
     boot_timeout_s: float = 2.0
@@ -97,6 +131,17 @@ class Cia402DriveSettings:
                 raise _RangeError(key, f"must be 1..4 (a PDO with a predefined COB-ID), got {getattr(self, key)}")
         for key in ("boot_timeout_s", "sdo_timeout_s", "close_timeout_s", "recovery_retry_s"):
             _check_positive(key, getattr(self, key))
+        _mode_number(self.mode_of_operation)
+
+    @property
+    def mode_number(self) -> int:
+        """The value written to 0x6060 (modes of operation); ValueError naming the key if bad."""
+        return _mode_number(self.mode_of_operation)
+
+    @property
+    def operating_mode(self) -> OperatingMode:
+        """Which objects the cyclic PDOs carry (see :class:`OperatingMode`)."""
+        return MODE_OF_NUMBER[self.mode_number]
 
     @property
     def display_name(self) -> str:

@@ -5,7 +5,10 @@ does beyond that is done here: applying the PDO mappings a master writes, answer
 TPDOs, taking RPDO data in, boot-up after an NMT reset (with the ~10 ms gap before the first
 heartbeat), the CiA 402 state machine with the standard's statusword values, a first-order
 velocity response with acceleration limits (computed from elapsed time at each SYNC), watching
-the controller's heartbeat (0x1016), and faults a test can inject.
+the controller's heartbeat (0x1016), and faults a test can inject. The drive follows the mode the
+master writes to 0x6060: profile velocity (3, and 9 alike), profile position (1: the set-point
+handshake, a move limited by 0x6081 / 0x6083 / 0x6084, target reached) and profile torque (4:
+torque actual follows the command, speed follows the torque through a first-order load).
 
 ``python -m drivers.canopen.sim --interface udp_multicast --channel 239.74.163.2 --drive 5``
 runs nodes on any bus until SIGTERM/SIGINT (``main(argv)`` is the entry a CLI verb calls). It
@@ -31,7 +34,9 @@ import canopen
 from drivers.base import DriverError
 from drivers.canbus import CanBusSettings, open_can_bus
 from drivers.canopen.cia402 import (
+    NEW_SETPOINT_BIT,
     REMOTE_BIT,
+    SETPOINT_ACKNOWLEDGE_BIT,
     STATUSWORD_OF_STATE,
     TARGET_REACHED_BIT,
     VOLTAGE_ENABLED_BIT,
@@ -51,6 +56,8 @@ logger = logging.getLogger("ladder.drivers.canopen.sim")
 
 BOOTUP_TO_HEARTBEAT_S = 0.01
 HEARTBEAT_ERROR = 0x8130  # EMCY "life guard error or heartbeat error"
+PROFILE_POSITION_MODE = 1
+PROFILE_TORQUE_MODE = 4
 
 
 def _mapping_entries(node: canopen.LocalNode, mapping_index: int) -> list[tuple[int, int, int]]:
@@ -327,7 +334,11 @@ class SimulatedNode:
 
 
 class SimulatedCia402Drive(SimulatedNode):
-    """A CiA 402 velocity drive: state machine, first-order velocity with acceleration limits."""
+    """A CiA 402 drive: state machine, first-order velocity with acceleration limits.
+
+    Position is in the units of velocity times minutes (revolutions when velocity is in rpm). In
+    torque mode the speed settles at ``torque * rpm_per_per_mille`` with ``load_time_constant_s``.
+    """
 
     kind = "drive"
 
@@ -337,9 +348,15 @@ class SimulatedCia402Drive(SimulatedNode):
         eds_path: str | None = None,
         time_constant_s: float = 0.05,
         target_window: int = 20,
+        position_window: int = 1,
+        rpm_per_per_mille: float = 2.0,
+        load_time_constant_s: float = 0.2,
     ) -> None:
         self.time_constant_s = time_constant_s
         self.target_window = target_window
+        self.position_window = position_window
+        self.rpm_per_per_mille = rpm_per_per_mille
+        self.load_time_constant_s = load_time_constant_s
         self.follow_offset = 0.0
         self.following = True
         self.fault_code: int | None = None
@@ -356,6 +373,12 @@ class SimulatedCia402Drive(SimulatedNode):
         self.velocity = 0.0
         self.position = 0.0
         self.mode = 3
+        self.target_position_input = 0  # 0x607A as last written
+        self.position_target: int | None = None  # the set-point taken on the last handshake
+        self.setpoint_acknowledged = False
+        self._setpoint_edge = False
+        self.target_torque = 0
+        self.torque = 0
         self.fault_code = None
         self._last_update: float | None = None
 
@@ -391,7 +414,15 @@ class SimulatedCia402Drive(SimulatedNode):
         word = STATUSWORD_OF_STATE[self.cia402_state] | REMOTE_BIT
         if self.cia402_state not in (Cia402State.SWITCH_ON_DISABLED, Cia402State.NOT_READY_TO_SWITCH_ON, Cia402State.FAULT):
             word |= VOLTAGE_ENABLED_BIT
-        if abs(self.velocity - self._effective_target()) <= self.target_window:
+        if self.mode == PROFILE_POSITION_MODE:
+            if self.setpoint_acknowledged:
+                word |= SETPOINT_ACKNOWLEDGE_BIT
+            if abs(self.position - self._position_goal()) <= self.position_window:
+                word |= TARGET_REACHED_BIT
+        elif self.mode == PROFILE_TORQUE_MODE:
+            if self.torque == self._effective_torque():
+                word |= TARGET_REACHED_BIT
+        elif abs(self.velocity - self._effective_target()) <= self.target_window:
             word |= TARGET_REACHED_BIT
         return word
 
@@ -404,6 +435,12 @@ class SimulatedCia402Drive(SimulatedNode):
             return self.mode
         if index == 0x6064:
             return (int(self.position) + 2**31) % 2**32 - 2**31
+        if index == 0x6077:
+            return self.torque
+        if index == 0x6071:
+            return self.target_torque
+        if index == 0x607A:
+            return self.target_position_input
         if index == 0x603F:
             return self.fault_code or 0
         if index == 0x6040:
@@ -418,6 +455,10 @@ class SimulatedCia402Drive(SimulatedNode):
                 self._advance(time.monotonic())
                 previous = self.controlword
                 self.controlword = value
+                if value & NEW_SETPOINT_BIT and not previous & NEW_SETPOINT_BIT:
+                    self._setpoint_edge = True  # taken at the SYNC, once 0x607A of this RPDO is in
+                elif not value & NEW_SETPOINT_BIT:
+                    self.setpoint_acknowledged = False
                 new_state = transition(self.cia402_state, value, previous)
                 if self.cia402_state is Cia402State.FAULT and new_state is not Cia402State.FAULT:
                     self.fault_code = None
@@ -426,6 +467,10 @@ class SimulatedCia402Drive(SimulatedNode):
                 self.cia402_state = new_state
         elif index == 0x60FF:
             self.target_velocity = value
+        elif index == 0x607A:
+            self.target_position_input = value
+        elif index == 0x6071:
+            self.target_torque = value
         elif index == 0x6060:
             self.mode = value
         elif index == 0x1016 and subindex == 1:
@@ -459,6 +504,43 @@ class SimulatedCia402Drive(SimulatedNode):
             return self.target_velocity + self.follow_offset
         return 0.0
 
+    def _effective_torque(self) -> int:
+        if self.cia402_state is Cia402State.OPERATION_ENABLED and self.mode == PROFILE_TORQUE_MODE:
+            return self.target_torque
+        return 0
+
+    def _position_goal(self) -> float:
+        """Where the position mode is heading: the set-point taken, else where the drive is."""
+        return self.position if self.position_target is None else float(self.position_target)
+
+    def _take_setpoint(self) -> None:
+        edge, self._setpoint_edge = self._setpoint_edge, False
+        if (
+            edge
+            and self.mode == PROFILE_POSITION_MODE
+            and self.cia402_state is Cia402State.OPERATION_ENABLED
+        ):
+            self.position_target = self.target_position_input
+            self.setpoint_acknowledged = True
+
+    def _advance_position(self, elapsed: float) -> None:
+        """A move to the set-point limited by profile velocity, acceleration and deceleration."""
+        error = self._position_goal() - self.position
+        profile_velocity = self._object_value(0x6081, 3000)
+        deceleration = self._object_value(0x6084, 6000)
+        # Position moves velocity / 60 per second, so from speed v the drive stops in v² / (120 a).
+        stopping_velocity = math.sqrt(120.0 * deceleration * abs(error))
+        wanted = math.copysign(min(profile_velocity, stopping_velocity), error)
+        speeding_up = abs(wanted) > abs(self.velocity) and wanted * self.velocity >= 0
+        limit = self._object_value(0x6083, 6000) if speeding_up else deceleration
+        change = max(-limit * elapsed, min(limit * elapsed, wanted - self.velocity))
+        self.velocity += change
+        self.position += self.velocity * elapsed / 60.0
+        remaining = self._position_goal() - self.position
+        if error == 0 or remaining == 0 or (remaining > 0) != (error > 0):
+            self.position = self._position_goal()  # arrived (a 20 ms step would overshoot)
+            self.velocity = 0.0
+
     def _advance(self, now: float) -> None:
         last, self._last_update = self._last_update, now
         if last is None:
@@ -466,6 +548,18 @@ class SimulatedCia402Drive(SimulatedNode):
         elapsed = min(now - last, 0.5)
         if elapsed <= 0 or not self.following:
             return
+        self.torque = self._effective_torque()
+        enabled = self.cia402_state is Cia402State.OPERATION_ENABLED
+        if enabled and self.mode == PROFILE_POSITION_MODE:
+            self._advance_position(elapsed)
+            return
+        if enabled and self.mode == PROFILE_TORQUE_MODE:
+            speed = self.torque * self.rpm_per_per_mille
+            self.velocity += (speed - self.velocity) * min(1.0, elapsed / self.load_time_constant_s)
+            self.position += self.velocity * elapsed / 60.0
+            return
+        if self.position_target is not None and not enabled:
+            self.position_target = None  # out of OPERATION ENABLED the set-point is dropped
         target = self._effective_target()
         if self.cia402_state is Cia402State.QUICK_STOP_ACTIVE:
             limit = self._object_value(0x6085, 20000)
@@ -488,6 +582,7 @@ class SimulatedCia402Drive(SimulatedNode):
         self.position += self.velocity * elapsed / 60.0
 
     def on_sync(self, now: float) -> None:
+        self._take_setpoint()
         self._advance(now)
 
     def housekeeping(self, now: float) -> None:
