@@ -523,9 +523,12 @@ class Cia402Drive(CommandedDrive):
     def _position_step(self, state: Cia402State | None, controlword: int) -> tuple[int, int]:
         """One step of the set-point handshake: the controlword with bits 4/5, and 0x607A."""
         if state is not Cia402State.OPERATION_ENABLED or controlword != Controlword.ENABLE_OPERATION:
-            if self._setpoint_in_flight is not None:
-                self._setpoint_new = True  # it may not have been taken: hand it over again
+            # A drive drops its set-point outside OPERATION ENABLED; like a velocity command, the
+            # target is handed over again once enabled (unless the drive was lost meanwhile).
+            if self._setpoint_in_flight is not None or self._acknowledged_position is not None:
+                self._setpoint_new = True
                 self._setpoint_in_flight = None
+                self._acknowledged_position = None
             return controlword, self._position_command
         acknowledged = bool((self._statusword or 0) & SETPOINT_ACKNOWLEDGE_BIT)
         controlword |= CHANGE_SET_IMMEDIATELY_BIT
@@ -652,6 +655,7 @@ class Cia402Drive(CommandedDrive):
         self._torque_command = 0
         self._setpoint_new = False
         self._setpoint_in_flight = None
+        self._acknowledged_position = None
 
     # -- state -----------------------------------------------------------------------------------
 

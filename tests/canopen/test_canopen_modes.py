@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from drivers.base import DriverError, DriveState
 from drivers.canopen.cia402 import NEW_SETPOINT_BIT, Cia402State
 from drivers.canopen.drive import Cia402Drive, WrongModeError
-from drivers.canopen.settings import Cia402DriveSettings, OperatingMode
+from drivers.canopen.settings import DRIVE_EDS, Cia402DriveSettings, OperatingMode, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
 from drivers.config import ConfigError, settings_from_mapping
 
-from .conftest import TickLoop
+from .conftest import THIRD_PARTY_EDS, TickLoop
 
 NODE = 6
 
@@ -168,3 +170,62 @@ def test_mapping_by_mode(simulation, network, open_drive, mode, rpdo, tpdo, seco
     assert mapped_objects(sim, 0x1600) == rpdo
     assert mapped_objects(sim, 0x1A00) == tpdo
     assert mapped_objects(sim, 0x1A01) == second_tpdo
+
+
+def test_position_mode_works_with_a_third_party_eds(simulation, network, open_drive):
+    sim = simulation.add(SimulatedCia402Drive(NODE, THIRD_PARTY_EDS))
+    drive = open_drive(node_id=NODE, eds_path=THIRD_PARTY_EDS, mode_of_operation="position")
+    loop = TickLoop(network, [drive])
+    drive.enable()
+    drive.set_target_position(12)
+    loop.run_until(lambda: drive.actual_position == 12 and drive.target_reached, 150)
+    assert sim.position_target == 12
+
+
+def test_an_eds_without_the_mode_objects_is_refused_naming_them(simulation, network, tmp_path):
+    text = Path(packaged_eds(DRIVE_EDS)).read_text()
+    start = text.index("[607A]")
+    without_target_position = text[:start] + text[text.index("[", start + 1):]
+    eds = tmp_path / "no_target_position.eds"
+    eds.write_text(without_target_position)
+    simulation.add(SimulatedCia402Drive(NODE))
+    drive = Cia402Drive(
+        network, Cia402DriveSettings(node_id=NODE, eds_path=str(eds), mode_of_operation="position")
+    )
+    with pytest.raises(DriverError, match=r"no_target_position.eds.*lacks .*0x607A.* for position mode"):
+        drive.open()
+
+
+@pytest.mark.timeout(30)
+def test_a_lost_drive_in_position_mode_forgets_its_target(simulation, network, open_drive):
+    sim, drive, loop = enabled_drive(simulation, network, open_drive, "position")
+    drive.set_target_position(400)  # far: still moving when the heartbeat stops
+    loop.run_until(lambda: drive.actual_velocity > 100.0, 100)
+    sim.stop_heartbeat()
+    loop.run_until(lambda: drive.state is DriveState.OFFLINE, 50)
+    loop.tick()
+    loop.tick()
+    assert sim.cia402_state is Cia402State.SWITCH_ON_DISABLED
+    assert sim.position_target is None
+    sim.resume_heartbeat()
+    loop.run_until(lambda: drive.state is DriveState.DISABLED, 100)
+    loop.run_until(lambda: drive.actual_velocity == 0.0, 100)
+    drive.enable()
+    loop.run_until(lambda: drive.state is DriveState.ENABLED, 15)
+    held = drive.actual_position
+    for _ in range(10):  # enabled again, but no set-point was handed over: it holds
+        loop.tick()
+    drive.read()
+    assert drive.actual_position == held and sim.position_target is None
+    assert not drive.target_reached
+
+
+def test_position_mode_resumes_its_target_after_quick_stop_and_enable(simulation, network, open_drive):
+    sim, drive, loop = enabled_drive(simulation, network, open_drive, "position")
+    drive.set_target_position(60)
+    loop.run_until(lambda: drive.actual_velocity > 100.0, 100)
+    drive.quick_stop()
+    loop.run_until(lambda: drive.state is DriveState.QUICK_STOP and drive.actual_velocity == 0.0, 50)
+    assert not drive.target_reached and drive.actual_position < 60
+    drive.enable()
+    loop.run_until(lambda: drive.actual_position == 60 and drive.target_reached, 200)
