@@ -50,7 +50,7 @@ def test_position_mode_moves_to_the_target_and_reports_target_reached(simulation
         index for index in range(1, len(sent))
         if sent[index] & NEW_SETPOINT_BIT and not sent[index - 1] & NEW_SETPOINT_BIT
     ]
-    assert len(edges) <= 1
+    assert len(edges) == 1
     loop.tick()
     drive.read()
     assert not drive.diagnostics()["controlword"] & NEW_SETPOINT_BIT
