@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
+from drivers.base import Drive, DriveState, WantedState
 from drivers.canbus import CanBusSettings
 
 #: The IPv4 multicast group and port ``udp_multicast`` buses use in tests.
@@ -372,7 +373,86 @@ def private_network_namespace(timeout: float = 10.0) -> NetworkNamespace:
     return NetworkNamespace(holder, user_namespace)
 
 
+# --- a control loop for driver tests ---------------------------------------------------------
+
+TICK_S = 0.02
+
+
+def run_at_50hz(seconds: float, body: Callable[[int], bool | None]) -> list[float]:
+    """Call ``body(tick)`` every 20 ms to absolute deadlines until it returns True or time is up.
+
+    Returns each call's duration in seconds. This is a test's own control loop (a stand-in for
+    the Ladder host), so its sleeping is timing, not synchronisation.
+    """
+    durations: list[float] = []
+    start = time.monotonic()
+    tick = 0
+    while time.monotonic() - start < seconds:
+        began = time.perf_counter()
+        done = body(tick)
+        durations.append(time.perf_counter() - began)
+        if done:
+            break
+        tick += 1
+        delay = start + tick * TICK_S - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    return durations
+
+
+class DriveTickLoop:
+    """A test's 50 Hz loop over one drive: ``read()`` then ``write()`` per tick."""
+
+    run = staticmethod(run_at_50hz)
+
+    @staticmethod
+    def tick(drive: Drive) -> None:
+        drive.read()
+        drive.write()
+
+    def until(self, drive: Drive, condition: Callable[[], bool], seconds: float) -> list[float]:
+        """Tick ``drive`` until ``condition()`` holds after a tick, or ``seconds`` pass."""
+        return run_at_50hz(seconds, lambda _tick: self.tick(drive) or condition())
+
+    def reach_speed(self, drive: Drive, rpm: float, seconds: float = 5.0) -> list[float]:
+        """Enable, command ``rpm`` and tick until the drive reports it (within 1 rpm)."""
+        drive.enable()
+        drive.set_velocity(rpm)
+        return self.until(
+            drive,
+            lambda: drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0,
+            seconds,
+        )
+
+    def until_back_disabled(self, drive: Any, seconds: float = 10.0) -> list[float]:
+        """Tick a lost drive until it is back; check it is DISABLED at zero and stays so for 0.5 s."""
+        durations = self.until(drive, lambda: drive.state is not DriveState.OFFLINE, seconds)
+        assert drive.state is DriveState.DISABLED, drive.diagnostics()
+        assert drive.wanted_state is WantedState.DISABLED and drive.velocity_command == 0.0
+        durations += self.until(drive, lambda: drive.state is not DriveState.DISABLED, 0.5)
+        assert drive.state is DriveState.DISABLED and abs(drive.actual_velocity) < 1.0, drive.diagnostics()
+        return durations
+
+
+def check_ticks_never_wait(durations: list[float]) -> None:
+    """Assert ticks only handed commands over and picked results up, never waiting on the link.
+
+    The median is what a tick costs (a tick doing bus I/O would cost at least one transaction,
+    ~0.2 ms on TCP, ~3 ms on RTU); the max allows a GIL hand-over on a busy 2-core machine
+    (5 ms switch interval) but not a transaction timeout (100 ms). bench/ has the tight figures.
+    """
+    assert durations, "no ticks ran"
+    ordered = sorted(durations)
+    median = ordered[len(ordered) // 2]
+    assert median < 0.001, f"median tick {median * 1000:.2f} ms"
+    assert ordered[-1] < 0.015, f"longest tick {ordered[-1] * 1000:.2f} ms"
+
+
 __all__ = [
+    "DriveTickLoop",
+    "TICK_S",
+    "check_ticks_never_wait",
+    "run_at_50hz",
     "MULTICAST_GROUP",
     "MULTICAST_PORT",
     "PYTHON",

@@ -16,42 +16,20 @@ from pathlib import Path
 import pytest
 from pymodbus.client import ModbusTcpClient
 
-from drivers.base import DriveState, WantedState
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.sim import SimulatedDrive, SimulatedModbusServer
 from drivers.serial.ptypair import PtyPair
+from drivers.testing import DriveTickLoop, check_ticks_never_wait
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
-TICK_S = 0.02
+
 
 
 def free_tcp_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def run_at_50hz(seconds: float, body: Callable[[int], bool | None]) -> list[float]:
-    """Call ``body(tick)`` every 20 ms to absolute deadlines until it returns True or time is up.
-
-    Returns each call's duration in seconds. This is the test's own control loop (a stand-in for
-    the Ladder host), so its sleeping is timing, not synchronisation.
-    """
-    durations: list[float] = []
-    start = time.monotonic()
-    tick = 0
-    while time.monotonic() - start < seconds:
-        began = time.perf_counter()
-        done = body(tick)
-        durations.append(time.perf_counter() - began)
-        if done:
-            break
-        tick += 1
-        delay = start + tick * TICK_S - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    return durations
 
 
 @pytest.fixture
@@ -147,43 +125,9 @@ def sim_process_factory() -> Iterator[Callable[..., SimProcess]]:
         process.kill()
 
 
-class DriveLoop:
-    """The test's 50 Hz control loop over one drive (a stand-in for the Ladder host)."""
-
-    run = staticmethod(run_at_50hz)
-
-    @staticmethod
-    def tick(drive: ModbusDrive) -> None:
-        drive.read()
-        drive.write()
-
-    def until(self, drive: ModbusDrive, condition: Callable[[], bool], seconds: float) -> list[float]:
-        """Tick ``drive`` until ``condition()`` holds after a tick, or ``seconds`` pass."""
-        return run_at_50hz(seconds, lambda _tick: self.tick(drive) or condition())
-
-    def reach_speed(self, drive: ModbusDrive, rpm: float, seconds: float = 5.0) -> list[float]:
-        """Enable, command ``rpm`` and tick until the drive reports it (within 1 rpm)."""
-        drive.enable()
-        drive.set_velocity(rpm)
-        return self.until(
-            drive,
-            lambda: drive.state is DriveState.ENABLED and abs(drive.actual_velocity - rpm) < 1.0,
-            seconds,
-        )
-
-    def until_back_disabled(self, drive: ModbusDrive, seconds: float = 10.0) -> list[float]:
-        """Tick a lost drive until it is back; check it is DISABLED at zero and stays so for 0.5 s."""
-        durations = self.until(drive, lambda: drive.state is not DriveState.OFFLINE, seconds)
-        assert drive.state is DriveState.DISABLED, drive.diagnostics()
-        assert drive.wanted_state is WantedState.DISABLED and drive.velocity_command == 0.0
-        durations += self.until(drive, lambda: drive.state is not DriveState.DISABLED, 0.5)
-        assert drive.state is DriveState.DISABLED and abs(drive.actual_velocity) < 1.0, drive.diagnostics()
-        return durations
-
-
 @pytest.fixture
-def loop() -> DriveLoop:
-    return DriveLoop()
+def loop() -> DriveTickLoop:
+    return DriveTickLoop()
 
 
 @pytest.fixture
@@ -251,20 +195,6 @@ def pymodbus_simulator(tmp_path: Path) -> Iterator[PymodbusSimulator]:
     simulator = PymodbusSimulator(tmp_path, free_tcp_port(), free_tcp_port()).start()
     yield simulator
     simulator.kill()
-
-
-def check_ticks_never_wait(durations: list[float]) -> None:
-    """Assert ticks only handed commands over and picked results up, never waiting on the link.
-
-    The median is what a tick costs (a tick doing bus I/O would cost at least one transaction,
-    ~0.2 ms on TCP, ~3 ms on RTU); the max allows a GIL hand-over on a busy 2-core machine
-    (5 ms switch interval) but not a transaction timeout (100 ms). bench/ has the tight figures.
-    """
-    assert durations, "no ticks ran"
-    ordered = sorted(durations)
-    median = ordered[len(ordered) // 2]
-    assert median < 0.001, f"median tick {median * 1000:.2f} ms"
-    assert ordered[-1] < 0.015, f"longest tick {ordered[-1] * 1000:.2f} ms"
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ import math
 from drivers.base import DriveNotFoundError, DriveState, WantedState
 from drivers.config import ConfigError
 from drivers.serial.drive import SerialDrive, SerialDriveSettings
-from drivers.serial.protocol import AXIS_CLOSED_LOOP, AXIS_IDLE, ProtocolError
+from drivers.serial.protocol import AXIS_IDLE, ProtocolError
 from drivers.serial.sim import SimulatedSerialDrive
 
 
