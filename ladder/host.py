@@ -244,6 +244,7 @@ class CartHost(HostCore):
                     worker.join(max(0.0, deadline - time.monotonic()))
         self._call_shutdown()
         self.toasts.flush(1.0)
+        self.toasts.release_dispatcher()
         logger.info("cart %s: stopped", self.cart_class.__name__)
 
     def wait(self, timeout_s: float | None = None) -> bool:

@@ -20,6 +20,8 @@ logger = logging.getLogger("ladder.toasts")
 
 Subscriber = Callable[["Toast"], object]
 
+DISPATCHER_IDLE_S = 30.0  # an idle delivery thread ends after this; the next toast starts one
+
 
 class Toast(str):
     """A toast is its text (so it compares and prints as a string) with where it came from."""
@@ -141,8 +143,7 @@ class Toasts:
             if self._synchronous:
                 self._deliver(toast)
             else:
-                self._ensure_dispatcher()
-                self._queue.put(toast)
+                self._enqueue(toast)
         return toast
 
     def recent(self) -> list[Toast]:
@@ -175,10 +176,21 @@ class Toasts:
             except Exception:
                 logger.exception("toast subscriber %r failed on %r", subscriber, toast.text)
 
-    def _ensure_dispatcher(self) -> None:
-        if self._dispatcher is not None:
-            return
+    def release_dispatcher(self) -> None:
+        """Let the delivery thread end once the queue is empty; the next toast starts another.
+
+        A host calls this when it stops, so a process that builds many hosts (a test run) does
+        not keep one idle thread per host.
+        """
         with self._lock:
+            if self._dispatcher is not None:
+                self._queue.put(None)
+
+    def _enqueue(self, toast: Toast) -> None:
+        # Under the lock, so the dispatcher cannot decide the queue is empty and end between
+        # this put and the check that a dispatcher is running.
+        with self._lock:
+            self._queue.put(toast)
             if self._dispatcher is None:
                 self._dispatcher = threading.Thread(
                     target=self._dispatch, name="ladder-toasts", daemon=True
@@ -187,9 +199,16 @@ class Toasts:
 
     def _dispatch(self) -> None:
         while True:
-            toast = self._queue.get()
+            try:
+                toast = self._queue.get(timeout=DISPATCHER_IDLE_S)
+            except queue.Empty:
+                toast = None
             if toast is None:
-                return
+                with self._lock:
+                    if self._queue.empty():
+                        self._dispatcher = None
+                        return
+                continue
             self._deliver(toast)
             with self._lock:
                 self._undelivered -= 1

@@ -63,8 +63,12 @@ def test_modbus_vfd_cart_after_an_outage(modbus_peer, cart_enabled: bool) -> Non
         host.cart.enabled = cart_enabled
         servers.append(SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", port)).start())
         if cart_enabled:
-            assert wait_for(lambda: at_speed(host), 10.0), host.cart.diagnostics()
-            assert sim_drive.enabled
+            # The driver disables the drive on reconnect and the measured speed decays on the
+            # drive's ramp, so for a few ticks before the cart's enable() lands the speed still
+            # reads 0.5 m/s: speed alone is not "driving again".
+            driving_again = lambda: (host.cart.drive.state is DriveState.ENABLED  # noqa: E731
+                                     and sim_drive.enabled and at_speed(host))
+            assert wait_for(driving_again, 10.0), host.cart.diagnostics()
         else:
             assert wait_for(lambda: host.cart.drive.state is DriveState.DISABLED, 5.0), host.cart.diagnostics()
             assert not wait_for(lambda: host.cart.drive.state is not DriveState.DISABLED, 0.5)
