@@ -1,10 +1,12 @@
-"""SIGTERM to ``ladder run`` on a cart whose simulated drive runs in another process.
+"""SIGTERM to ``ladder run`` on a cart whose simulated drives run in another process.
 
-The simulated VFD and BMS run in a process of their own (``python -m carts.bench peers --trace``),
-which prints an ``event`` line, stamped with the system-wide monotonic clock, each time the
-drive's enable state or setpoint changes, at the write that changed it. The test sends SIGTERM
-once the cart drives, and checks from those lines that the drive was commanded to zero and
-disabled before the ``ladder run`` process exited.
+The simulated drives and BMS run in a process of their own (``python -m carts.bench peers
+--trace``), which prints an ``event`` line, stamped with the system-wide monotonic clock, each
+time a drive's enable state or command changes (the Modbus VFD at the write that changed it, the
+CiA 402 drives within 2 ms). The test sends SIGTERM once the cart drives, and checks from those
+lines that every drive was commanded to zero and disabled before the ``ladder run`` process
+exited. The Modbus VFD cart talks over loopback TCP; the differential-drive cart's two CiA 402
+drives over a ``udp_multicast`` CAN bus in a private network namespace.
 """
 
 from __future__ import annotations
@@ -14,11 +16,12 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from drivers.testing import start_ready_process
+from drivers.testing import NetworkNamespace, multicast_bus_settings, start_ready_process
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "carts" / "configs"
@@ -26,13 +29,42 @@ CONFIGS = REPO / "carts" / "configs"
 EVENT = re.compile(r"^event (?P<time>[0-9.]+) (?P<name>\S+) enabled=(?P<enabled>[01]) command=(?P<command>\S+)$")
 
 
-def drive_events(lines: list[str]) -> list[tuple[float, bool, float]]:
+def drive_events(lines: list[str], drive: str) -> list[tuple[float, bool, float]]:
+    """(time, enabled, command) of each change of ``drive`` the peers process traced."""
     events = []
     for line in lines:
         match = EVENT.match(line.strip())
-        if match and match["name"] == "vfd:drive":
+        if match and match["name"] == drive:
             events.append((float(match["time"]), match["enabled"] == "1", float(match["command"])))
     return events
+
+
+def check_stopped_before_exit(events: list[tuple[float, bool, float]], signalled: float, exited: float) -> None:
+    """The drive moved, was commanded to zero and disabled after the signal and before the exit,
+    and nothing enabled it again."""
+    moving = [event for event in events if event[1] and abs(event[2]) > 100]
+    assert moving, events
+    after_signal = [event for event in events if event[0] >= signalled]
+    stopped = [event for event in after_signal if not event[1] and event[2] == 0.0]
+    assert stopped, f"the drive was never commanded to zero and disabled: {events}"
+    assert stopped[0][0] < exited, (stopped[0], exited)
+    assert not any(event[1] for event in events if event[0] > stopped[0][0])
+
+
+def sigterm_when_moving(cart: subprocess.Popen[str], moving: Callable[[], object]) -> tuple[float, float, str]:
+    """Wait for ``moving()``, SIGTERM the cart; (signalled, exited, stderr) on the monotonic clock."""
+    try:
+        moving()
+        signalled = time.monotonic()
+        cart.send_signal(signal.SIGTERM)
+        _stdout, stderr = cart.communicate(timeout=15)
+        exited = time.monotonic()
+    finally:
+        cart.kill()
+    assert cart.returncode == 0, stderr
+    assert exited - signalled < 5.0, "the stop took too long"
+    assert "SIGTERM received" in stderr
+    return signalled, exited, stderr
 
 
 @pytest.mark.timeout(60)
@@ -51,27 +83,50 @@ def test_sigterm_commands_the_drive_to_zero_and_disables_it_before_exit(tmp_path
              "--config", str(config)],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
-        try:
-            peers.wait_for_line(lambda line: bool((m := EVENT.match(line.strip())))
-                                and m["enabled"] == "1" and float(m["command"]) > 100, 20)
-            signalled = time.monotonic()
-            cart.send_signal(signal.SIGTERM)
-            stdout, stderr = cart.communicate(timeout=15)
-            exited = time.monotonic()
-        finally:
-            cart.kill()
-        assert cart.returncode == 0, stderr
-        assert exited - signalled < 5.0, "the stop took too long"
-        assert "SIGTERM received" in stderr
+        signalled, exited, _stderr = sigterm_when_moving(cart, lambda: peers.wait_for_line(
+            lambda line: bool((m := EVENT.match(line.strip())))
+            and m["enabled"] == "1" and float(m["command"]) > 100, 20))
+        check_stopped_before_exit(drive_events(peers.lines, "vfd:drive"), signalled, exited)
+    finally:
+        peers.stop()
 
-        events = drive_events(peers.lines)
-        moving = [event for event in events if event[1] and event[2] > 100]
-        assert moving, events
-        after_signal = [event for event in events if event[0] >= signalled]
-        stopped = [event for event in after_signal if not event[1] and event[2] == 0.0]
-        assert stopped, f"the drive was never commanded to zero and disabled: {events}"
-        assert stopped[0][0] < exited, (stopped[0], exited)
-        # Nothing enabled it again afterwards.
-        assert not any(event[1] for event in events if event[0] > stopped[0][0])
+
+@pytest.mark.multicast
+@pytest.mark.timeout(90)
+def test_sigterm_zeroes_and_disables_both_canopen_drives_before_exit(
+    tmp_path: Path, network_namespace: NetworkNamespace
+):
+    bus = multicast_bus_settings()
+    bus_table = (f'{{ interface = "udp_multicast", channel = "{bus.channel}", '
+                 f'options = {{ port = {bus.options["port"]} }} }}')
+    bench_config = (CONFIGS / "diff_drive.bench.toml").read_text()
+    virtual_bus = 'bus = { interface = "virtual", channel = "diff-drive-bench" }'
+    assert bench_config.count(virtual_bus) == 2  # the cart's [can] and the simulator's
+    config = tmp_path / "cart.toml"
+    config.write_text(bench_config.replace(virtual_bus, f"bus = {bus_table}"))
+    peers = network_namespace.start_ready_process(
+        [sys.executable, "-m", "carts.bench", "peers", "--config", str(config), "--trace"],
+        cwd=REPO, name="simulated CiA 402 drives", timeout=20,
+    )
+    try:
+        cart = subprocess.Popen(
+            network_namespace.command(
+                [sys.executable, "-m", "ladder", "run",
+                 f"{REPO}/tests/carts/moving_diff_drive_cart.py:MovingDiffDriveCart", "--config", str(config)]),
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        drives = ("can:drive1", "can:drive2")
+
+        seen_moving: set[str] = set()
+
+        def both_moving(line: str) -> bool:
+            match = EVENT.match(line.strip())
+            if match and match["enabled"] == "1" and abs(float(match["command"])) > 100:
+                seen_moving.add(match["name"])
+            return seen_moving.issuperset(drives)
+
+        signalled, exited, _stderr = sigterm_when_moving(cart, lambda: peers.wait_for_line(both_moving, 30))
+        for drive in drives:
+            check_stopped_before_exit(drive_events(peers.lines, drive), signalled, exited)
     finally:
         peers.stop()
