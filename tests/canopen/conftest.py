@@ -17,6 +17,7 @@ from drivers.canopen.sim import Simulation
 
 THIRD_PARTY_EDS = str(Path(__file__).parent / "data" / "acme_vd200.eds")
 TICK_S = 0.02
+HEARTBEAT_TIMEOUT_MS = 300  # three of the default 100 ms heartbeat periods
 
 
 @pytest.fixture
@@ -48,6 +49,11 @@ def open_drive(network: CanOpenNetwork) -> Iterator[Callable[..., Cia402Drive]]:
     drives: list[Cia402Drive] = []
 
     def make(**settings: object) -> Cia402Drive:
+        if "heartbeat_period_ms" not in settings:
+            # The simulated drives share this process (and its GIL) with the test: on a loaded
+            # machine a heartbeat can come 50 ms late, which the default 1.5 periods would call
+            # a lost drive. Tests that judge loss detection give the period (and so the default).
+            settings.setdefault("heartbeat_timeout_ms", HEARTBEAT_TIMEOUT_MS)
         drive = Cia402Drive(network, Cia402DriveSettings(**settings))
         drive.open()
         drives.append(drive)

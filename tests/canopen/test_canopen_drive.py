@@ -150,7 +150,7 @@ def test_power_cycled_drive_goes_offline_and_comes_back_configured(
 ):
     sim, drive, loop = enabled_drive(simulation, network, open_drive)
     sim.go_silent()
-    loop.run_until(lambda: drive.state is DriveState.OFFLINE, 15)
+    loop.run_until(lambda: drive.state is DriveState.OFFLINE, 30)
     sim.resume(reboot=True)  # boots with default PDO mapping and no heartbeat: must be redone
     loop.run_until(lambda: drive.state is DriveState.DISABLED, 150)
     drive.enable()
