@@ -425,6 +425,14 @@ class SimulatedModbusServer:
             self._error = error
             self._ready.set()
         finally:
+            # Requests still in flight when the server stopped: end them here, as asyncio.run()
+            # would, instead of leaving "Task was destroyed but it is pending" at exit.
+            pending = asyncio.all_tasks(loop)
+            for task in pending:
+                task.cancel()
+            if pending:
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            loop.run_until_complete(loop.shutdown_asyncgens())
             loop.close()
 
     @property

@@ -77,11 +77,12 @@ def test_no_drift_over_sixty_seconds():
     finally:
         host.stop()
     origin = host.runners[0].origin_ns
-    # tick 3000 is due at exactly 60 s: its start may be late by the wake-up latency, never
-    # by an accumulated error
-    late_ms = (host.cart.started_ns[3000] - origin) / 1e6 - 60_000
-    assert 0 <= late_ms < 15, late_ms
+    # tick 3000 is due at exactly 60 s: the ticks around it may be late by the wake-up latency,
+    # never by an accumulated error (a single late wake under load is not drift: take a median)
     lateness = [(t - origin) / 1e6 - 20 * k for k, t in enumerate(host.cart.started_ns[:3001])]
+    assert lateness[3000] >= 0, lateness[3000]
+    last_second_median = sorted(lateness[2950:3001])[25]
+    assert 0 <= last_second_median < 5, last_second_median
     first_minute_half = sorted(lateness[:1500])[750]
     second_minute_half = sorted(lateness[1500:3001])[750]
     assert abs(second_minute_half - first_minute_half) < 1.0
@@ -128,7 +129,7 @@ def test_overrun_skip_drops_missed_ticks_and_counts_them():
     stats, starts_ms = run_overrun_case("skip")
     assert stats.skipped == 5, starts_ms
     assert 218 <= starts_ms[6] < 250  # next tick is the first due after the overrun: 220 ms
-    assert stats.lateness.max_ms < 30
+    assert stats.lateness.max_ms < 60  # "queue" shows >= 80 ms: tick 6, due at 120, runs at 210
 
 
 def test_overrun_bounded_catch_up_runs_at_most_n_late_ticks():

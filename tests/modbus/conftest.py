@@ -45,9 +45,11 @@ def tcp_server(sim_drive: SimulatedDrive) -> Iterator[SimulatedModbusServer]:
 
 @pytest.fixture
 def tcp_drive(tcp_server: SimulatedModbusServer) -> Iterator[ModbusDrive]:
-    drive = ModbusDrive(
-        ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": tcp_server.port}})
-    )
+    # The simulated VFD's server thread shares this process's GIL with the test; on a loaded
+    # machine an answer can take longer than the 100 ms default. Timeout tests set their own.
+    drive = ModbusDrive(ModbusDriveSettings.from_mapping(
+        {"name": "vfd", "link": {"port": tcp_server.port, "timeout_s": 0.5}}
+    ))
     drive.open()
     yield drive
     drive.close()

@@ -89,19 +89,26 @@ def test_server_killed_mid_run_loop_keeps_ticking_and_reconnects(ticks_never_wai
 
 
 def test_silent_and_slow_server_never_block_the_tick(
-    ticks_never_wait, loop, tcp_drive: ModbusDrive, tcp_server: SimulatedModbusServer
+    ticks_never_wait, loop, tcp_server: SimulatedModbusServer
 ) -> None:
-    loop.reach_speed(tcp_drive, 500.0)
-    tcp_server.silent = True
-    durations = loop.until(tcp_drive, lambda: tcp_drive.state is DriveState.OFFLINE, 3.0)
-    assert tcp_drive.state is DriveState.OFFLINE
-    assert tcp_drive.diagnostics()["link_errors"] >= 1
-    tcp_server.silent = False
-    tcp_server.delay_s = 0.03  # answers later than a tick
-    durations += loop.until_back_disabled(tcp_drive)
-    durations += loop.reach_speed(tcp_drive, 700.0, seconds=10.0)
-    assert tcp_drive.actual_velocity == pytest.approx(700.0, abs=1.0)
-    ticks_never_wait(durations)
+    # The default 100 ms transaction timeout, so the silence is a link error before the
+    # feedback goes stale (the tcp_drive fixture allows 500 ms).
+    drive = ModbusDrive(ModbusDriveSettings.from_mapping({"name": "vfd", "link": {"port": tcp_server.port}}))
+    drive.open()
+    try:
+        loop.reach_speed(drive, 500.0)
+        tcp_server.silent = True
+        durations = loop.until(drive, lambda: drive.state is DriveState.OFFLINE, 3.0)
+        assert drive.state is DriveState.OFFLINE
+        assert drive.diagnostics()["link_errors"] >= 1
+        tcp_server.silent = False
+        tcp_server.delay_s = 0.03  # answers later than a tick
+        durations += loop.until_back_disabled(drive)
+        durations += loop.reach_speed(drive, 700.0, seconds=10.0)
+        assert drive.actual_velocity == pytest.approx(700.0, abs=1.0)
+        ticks_never_wait(durations)
+    finally:
+        drive.close()
 
 
 def test_exception_responses_are_typed_errors_naming_register_and_reason(
