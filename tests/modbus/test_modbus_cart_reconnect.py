@@ -85,9 +85,12 @@ def check_loop_health(before, after, elapsed_s: float) -> None:
     assert after.state.value == "running"
     # Margins for a noisy shared 2-core machine (bench/ has the tight figures). The duration max
     # says no tick ever waited on the dead link: that would cost a whole transaction timeout.
-    # Lateness gets no max: a rare late wake-up under load is the scheduler's, not the driver's.
-    assert after.lateness.p95_ms < 5.0, after.lateness
-    assert after.duration.p95_ms < 5.0, after.duration
+    # Lateness gets no max: a rare late wake-up under load is the scheduler's, not the driver's;
+    # over a few dozen ticks p95 is the second-worst, so it is held under half an interval, and
+    # a tick's duration may include two 5 ms GIL hand-overs.
+    assert after.lateness.p50_ms < 2.0, after.lateness
+    assert after.lateness.p95_ms < INTERVAL_MS / 2, after.lateness
+    assert after.duration.p95_ms < 10.0, after.duration
     assert after.duration.max_ms < TIMEOUT_S * 1000 / 2, after.duration
     assert after.overruns - before.overruns <= max(1, ticks // 50)
 
