@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "carts" / "configs"
 
 EVENT = re.compile(r"^event (?P<time>[0-9.]+) (?P<name>\S+) enabled=(?P<enabled>[01]) command=(?P<command>\S+)$")
+MOVING_COMMAND = 100  # |command| above this, enabled: the drive is being driven
 
 
 def drive_events(lines: list[str], drive: str) -> list[tuple[float, bool, float]]:
@@ -42,13 +43,26 @@ def drive_events(lines: list[str], drive: str) -> list[tuple[float, bool, float]
 def check_stopped_before_exit(events: list[tuple[float, bool, float]], signalled: float, exited: float) -> None:
     """The drive moved, was commanded to zero and disabled after the signal and before the exit,
     and nothing enabled it again."""
-    moving = [event for event in events if event[1] and abs(event[2]) > 100]
+    moving = [event for event in events if event[1] and abs(event[2]) > MOVING_COMMAND]
     assert moving, events
     after_signal = [event for event in events if event[0] >= signalled]
     stopped = [event for event in after_signal if not event[1] and event[2] == 0.0]
     assert stopped, f"the drive was never commanded to zero and disabled: {events}"
     assert stopped[0][0] < exited, (stopped[0], exited)
     assert not any(event[1] for event in events if event[0] > stopped[0][0])
+
+
+def all_moving(drives: tuple[str, ...]) -> Callable[[str], bool]:
+    """A line predicate for ``wait_for_line``: true once every one of ``drives`` was traced moving."""
+    seen_moving: set[str] = set()
+
+    def predicate(line: str) -> bool:
+        match = EVENT.match(line.strip())
+        if match and match["enabled"] == "1" and abs(float(match["command"])) > MOVING_COMMAND:
+            seen_moving.add(match["name"])
+        return seen_moving.issuperset(drives)
+
+    return predicate
 
 
 def sigterm_when_moving(cart: subprocess.Popen[str], moving: Callable[[], object]) -> tuple[float, float, str]:
@@ -83,9 +97,8 @@ def test_sigterm_commands_the_drive_to_zero_and_disables_it_before_exit(tmp_path
              "--config", str(config)],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
-        signalled, exited, _stderr = sigterm_when_moving(cart, lambda: peers.wait_for_line(
-            lambda line: bool((m := EVENT.match(line.strip())))
-            and m["enabled"] == "1" and float(m["command"]) > 100, 20))
+        signalled, exited, _stderr = sigterm_when_moving(
+            cart, lambda: peers.wait_for_line(all_moving(("vfd:drive",)), 20))
         check_stopped_before_exit(drive_events(peers.lines, "vfd:drive"), signalled, exited)
     finally:
         peers.stop()
@@ -116,16 +129,8 @@ def test_sigterm_zeroes_and_disables_both_canopen_drives_before_exit(
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         drives = ("can:drive1", "can:drive2")
-
-        seen_moving: set[str] = set()
-
-        def both_moving(line: str) -> bool:
-            match = EVENT.match(line.strip())
-            if match and match["enabled"] == "1" and abs(float(match["command"])) > 100:
-                seen_moving.add(match["name"])
-            return seen_moving.issuperset(drives)
-
-        signalled, exited, _stderr = sigterm_when_moving(cart, lambda: peers.wait_for_line(both_moving, 30))
+        signalled, exited, _stderr = sigterm_when_moving(
+            cart, lambda: peers.wait_for_line(all_moving(drives), 30))
         for drive in drives:
             check_stopped_before_exit(drive_events(peers.lines, drive), signalled, exited)
     finally:
