@@ -35,10 +35,22 @@ Strings of the form ``${NAME.KEY}`` anywhere in the cart's tables are replaced w
 simulators report once started (a whole-string placeholder takes the value's own type, so
 ``port = "${vfd.port}"`` becomes an integer).
 
-``auto`` runs the simulators in a child process wherever the bus allows it (Modbus, serial, CAN
-on SocketCAN or udp_multicast), so their Python work does not compete with the cart's loops for
-the GIL; a ``virtual`` CAN bus exists inside one process only, so its simulators run in the
-cart's process. ``python -m carts.bench peers --config FILE`` (or ``--spec JSON``, as the bench
+``auto`` runs the simulators in a child process (Modbus, serial, CAN on SocketCAN or
+udp_multicast), so their Python work does not compete with the cart's loops for the GIL. A
+``virtual`` CAN bus exists inside one process only; its nodes go to the child process too when
+the cart reaches their bus through the placeholders (``bus = { interface = "${can.interface}",
+channel = "${can.channel}" }``), over a bus that crosses processes:
+
+- SocketCAN ``vcan0`` where this machine has it up (the simulator's bus becomes ``socketcan`` /
+  ``vcan0``);
+- elsewhere (a laptop: no kernel CAN, no root) the virtual channel inside the child process,
+  served to the cart by a :class:`~drivers.canbus.CanBusHub` on 127.0.0.1 (python-can-remote):
+  the placeholders become ``remote`` / ``ws://127.0.0.1:PORT/``.
+
+A cart whose tables name the ``virtual`` bus themselves keeps the nodes in its process, and so
+does ``simulators_in = "cart"`` (for stepping and debugging both sides in one process; the
+placeholders are then the virtual bus). ``python -m carts.bench peers --config FILE`` (or
+``--spec JSON``, as the bench
 starts it) runs them in a process of their own; with ``--trace`` it prints one
 ``event`` line per change of a simulated drive's enable state or command (used by the tests to
 watch a cart from the drive's side).
@@ -123,7 +135,9 @@ class CanOpenSimulatorSettings:
     bus: dict[str, Any] = _key(
         factory=lambda: {"interface": "virtual", "channel": "ladder-bench"},
         doc="the python-can bus, a table as the cart's `[can] bus` (`interface`, `channel`, `bitrate`, "
-            "`options`); a `virtual` bus exists in one process, so its nodes run in the cart's",
+            "`options`). A `virtual` bus exists in one process: its nodes run in a child process "
+            "(over SocketCAN `vcan0` where it is up, else a hub on 127.0.0.1) when the cart's bus is "
+            "`${NAME.interface}` / `${NAME.channel}`, else in the cart's",
     )
     drives: list[int] = _key(factory=list, doc="node ids (1..127) of simulated CiA 402 drives; each runs "
                                                "the mode the cart writes to 0x6060")
@@ -143,7 +157,14 @@ class CanOpenSimulatorSettings:
 
     @property
     def needs_cart_process(self) -> bool:
+        """On a ``virtual`` bus: in the cart's process unless carried across (see the module)."""
         return self.bus.get("interface") == "virtual"
+
+    def reached_by_placeholder(self, cart_config: Mapping[str, Any]) -> bool:
+        """Whether the cart's tables name this simulator's bus by ``${NAME.interface}`` or
+        ``${NAME.channel}`` (so it may be carried to another process)."""
+        wanted = (f"${{{self.name}.interface}}", f"${{{self.name}.channel}}")
+        return any(placeholder in text for text in _strings_in(cart_config) for placeholder in wanted)
 
 
 @dataclass(frozen=True)
@@ -246,8 +267,9 @@ class _BenchTable:
     """The keys of ``[bench]``; the entries of the two lists are read each on its own."""
 
     simulators_in: Literal["auto", "cart", "process"] = _key(
-        "auto", doc="where the simulators run: `cart` (the cart's process), `process` (one child "
-                    "process), `auto` (a child process, except nodes on a `virtual` CAN bus)")
+        "auto", doc="where the simulators run: `cart` (the cart's process), `process` or `auto` (one "
+                    "child process; nodes on a `virtual` CAN bus too when the cart reaches it by "
+                    "placeholders, else in the cart's process)")
     simulator: list[dict[str, Any]] = _key(factory=list, doc="one `[[bench.simulator]]` entry per "
                                                              "simulator, chosen by `kind` (rows below)")
     script: list[dict[str, Any]] = _key(factory=list, doc="`[[bench.script]]` entries: upper IO "
@@ -358,6 +380,30 @@ def substitute(
     return _PLACEHOLDER.sub(lambda match: str(lookup(match)), value)
 
 
+def _strings_in(value: Any) -> list[str]:
+    """Every string inside a config value (tables and lists walked)."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, Mapping):
+        return [text for item in value.values() for text in _strings_in(item)]
+    if isinstance(value, list):
+        return [text for item in value for text in _strings_in(item)]
+    return []
+
+
+#: The SocketCAN channel a virtual bench bus moves to when this machine has it up.
+VCAN_CHANNEL = "vcan0"
+
+
+def cross_process_can_bus() -> dict[str, Any] | None:
+    """The SocketCAN bus a virtual bench bus moves to (``vcan0`` when up), or None: a hub then."""
+    from drivers.canbus import kernel_has_socketcan, network_interface_is_up
+
+    if kernel_has_socketcan() and network_interface_is_up(VCAN_CHANNEL):
+        return {"interface": "socketcan", "channel": VCAN_CHANNEL}
+    return None
+
+
 # --- the simulators themselves -----------------------------------------------------------------
 
 
@@ -374,12 +420,24 @@ class _Started:
         self.control = control  # faults and observation (carts.bench_faults)
 
 
-def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config: Mapping[str, Any]) -> _Started:
-    from drivers.canbus import open_can_bus
+def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config: Mapping[str, Any],
+                   hub_host: str | None = None) -> _Started:
+    """``hub_host``: serve the (virtual) bus to other processes from that loopback address."""
+    from drivers.canbus import CanBusHub, open_can_bus
     from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive, Simulation
 
     bus = CanBusSettings.from_mapping(settings.bus, f"simulator {settings.name}: bus")
-    simulation = Simulation(open_can_bus(bus)).start()
+    reached = bus
+    hub = None
+    if hub_host is not None:
+        hub = CanBusHub(bus.channel, host=hub_host).start()
+        reached = hub.client_settings
+    try:
+        simulation = Simulation(open_can_bus(bus)).start()
+    except BaseException:
+        if hub is not None:
+            hub.stop()
+        raise
     drives = []
     try:
         for node_id in settings.drives:
@@ -389,7 +447,14 @@ def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config
                                         time_scale=settings.bms_time_scale))
     except BaseException:
         simulation.stop()
+        if hub is not None:
+            hub.stop()
         raise
+
+    def stop() -> None:
+        simulation.stop()
+        if hub is not None:
+            hub.stop()
 
     def watch() -> dict[str, tuple[bool, float]]:
         return {
@@ -399,7 +464,7 @@ def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config
         }
 
     control = CanOpenControl(devices_of(settings, cart_config), simulation)
-    return _Started(settings.name, {"channel": bus.channel, "interface": bus.interface}, simulation.stop, watch,
+    return _Started(settings.name, {"channel": reached.channel, "interface": reached.interface}, stop, watch,
                     control)
 
 
@@ -509,11 +574,17 @@ def _start_serial(settings: SerialSimulatorSettings, workdir: str, cart_config: 
 _STARTERS = {"canopen": _start_canopen, "modbus": _start_modbus, "serial": _start_serial}
 
 
-def _start_all(simulators: Sequence[SimulatorSettings], workdir: str, cart_config: Mapping[str, Any]) -> list[_Started]:
+def _start_all(simulators: Sequence[SimulatorSettings], workdir: str, cart_config: Mapping[str, Any],
+               hubs: Mapping[str, str] | None = None) -> list[_Started]:
+    """Start each simulator; ``hubs``: CANopen simulator name -> the loopback address its bus is
+    served on to other processes."""
     started: list[_Started] = []
     try:
         for simulator in simulators:
-            started.append(_STARTERS[simulator.kind](simulator, workdir, cart_config))  # type: ignore[arg-type]
+            if isinstance(simulator, CanOpenSimulatorSettings) and hubs and simulator.name in hubs:
+                started.append(_start_canopen(simulator, workdir, cart_config, hubs[simulator.name]))
+            else:
+                started.append(_STARTERS[simulator.kind](simulator, workdir, cart_config))  # type: ignore[arg-type]
     except BaseException:
         for running in reversed(started):
             running.stop()
@@ -541,18 +612,40 @@ class BenchPeers:
         self._child_samples: collections.deque[tuple[float, dict[str, dict[str, Any]]]] = collections.deque(
             maxlen=100_000)
         self._latest_child_sample: dict[str, dict[str, Any]] = {}
+        self._hubs: dict[str, str] = {}  # CANopen simulator name -> where its virtual bus is served
+
+    def _place(self) -> tuple[list[SimulatorSettings], list[SimulatorSettings]]:
+        """The simulators for this process and those for the child, as they will run there."""
+        mode = self.settings.simulators_in
+        local: list[SimulatorSettings] = []
+        remote: list[SimulatorSettings] = []
+        for simulator in self.settings.simulators:
+            if mode == "cart":
+                local.append(simulator)
+            elif not simulator.needs_cart_process:
+                remote.append(simulator)
+            elif isinstance(simulator, CanOpenSimulatorSettings) and simulator.reached_by_placeholder(self.cart_config):
+                vcan = cross_process_can_bus()
+                if vcan is not None:
+                    remote.append(dataclasses.replace(simulator, bus=vcan))
+                    logger.info("simulator %s: its virtual bus runs on SocketCAN %s", simulator.name,
+                                vcan["channel"])
+                else:
+                    remote.append(simulator)
+                    self._hubs[simulator.name] = "127.0.0.1"
+            else:
+                (logger.warning if mode == "process" else logger.info)(
+                    "simulator %s runs in the cart's process: the cart names its bus %s:%s itself "
+                    "(${%s.interface} / ${%s.channel} would let it run in a process of its own)",
+                    simulator.name, simulator.bus.get("interface"), simulator.bus.get("channel"),
+                    simulator.name, simulator.name,
+                )
+                local.append(simulator)
+        return local, remote
 
     def start(self) -> BenchPeers:
         """Start every simulator; returns once all of them are serving."""
-        mode = self.settings.simulators_in
-        local = [s for s in self.settings.simulators if mode == "cart" or s.needs_cart_process]
-        remote = [s for s in self.settings.simulators if s not in local]
-        if mode == "process":
-            for simulator in local:
-                logger.warning(
-                    "simulator %s runs in the cart's process: its bus %s exists in one process only",
-                    simulator.name, getattr(simulator, "bus", {}).get("interface"),
-                )
+        local, remote = self._place()
         try:
             if remote:
                 self._start_child(remote)
@@ -572,6 +665,7 @@ class BenchPeers:
             "simulators": [asdict(simulator) for simulator in simulators],
             "workdir": self._workdir.name,
             "cart_config": self.cart_config,
+            "hubs": self._hubs,
         })
         child = subprocess.Popen(
             [sys.executable, "-m", "carts.bench", "peers", "--spec", spec, "--control"],
@@ -599,6 +693,9 @@ class BenchPeers:
                 break
         for simulator in simulators:
             self.where[simulator.name] = f"child process {child.pid}"
+            if simulator.name in self._hubs:
+                served = self.values.get(simulator.name, {}).get("channel")
+                self.where[simulator.name] += f" (its virtual CAN bus served at {served})"
             self._remote.add(simulator.name)
         threading.Thread(target=self._drain, args=(child,), name="bench-peers-output", daemon=True).start()
 
@@ -1020,7 +1117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal_number, lambda *_: done.set())
     workdir = spec.get("workdir") or tempfile.mkdtemp(prefix="ladder-peers-")
     try:
-        started = _start_all(simulators, workdir, spec.get("cart_config", {}))
+        started = _start_all(simulators, workdir, spec.get("cart_config", {}), spec.get("hubs"))
     except (DriverError, OSError, RuntimeError, TimeoutError) as error:
         print(f"simulators: could not start: {error}", file=sys.stderr, flush=True)
         return 1

@@ -210,9 +210,11 @@ def test_the_cia301_checker_catches_what_it_must():
 def _bench_config(tmp_path: Path, channel: str) -> Path:
     """The packaged bench config on SocketCAN, its periods scaled by the time factor."""
     text = (REPO / "carts" / "configs" / "diff_drive.bench.toml").read_text()
-    virtual = 'bus = { interface = "virtual", channel = "diff-drive-bench" }'
-    assert text.count(virtual) == 2
-    text = text.replace(virtual, f'bus = {{ interface = "socketcan", channel = "{channel}" }}')
+    simulator_bus = 'bus = { interface = "virtual", channel = "diff-drive-bench" }'
+    cart_bus = 'bus = { interface = "${can.interface}", channel = "${can.channel}" }'
+    assert text.count(simulator_bus) == 1 and text.count(cart_bus) == 1
+    socketcan = f'bus = {{ interface = "socketcan", channel = "{channel}" }}'
+    text = text.replace(simulator_bus, socketcan).replace(cart_bus, socketcan)
     text = re.sub(r"^(heartbeat_timeout_ms = .*)$", r"\1\ncontroller_heartbeat_timeout_ms = 500", text,
                   flags=re.MULTILINE)  # the drives' watch on the controller (0x1016), the default
     for key in ("heartbeat_period_ms", "heartbeat_timeout_ms", "controller_heartbeat_ms", "period_ms",

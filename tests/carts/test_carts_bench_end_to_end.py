@@ -1,7 +1,8 @@
 """``ladder bench CART --duration S`` for each reference cart, judged from its summary and exit code.
 
-Each run starts the simulated peers its packaged bench config names (the CANopen nodes beside the
-cart on ``virtual``, the Modbus server and the serial controller in a child process), drives the
+Each run starts the simulated peers its packaged bench config names in a child process (the
+CANopen nodes' virtual bus carried there over SocketCAN vcan0 or a hub on 127.0.0.1, the Modbus
+server, the serial controller), drives the
 cart with the config's script, and must show: every loop ticking at its rate, no restart and no
 error, the cart at the commanded speed, nothing stopping it.
 """
@@ -79,5 +80,8 @@ def test_the_summary_shows_the_devices_as_they_were_while_the_loops_ran(ladder):
         assert (devices[wheel]["state"], devices[wheel]["cia402_state"]) == ("enabled", "operation enabled"), devices
         assert devices[wheel]["nmt_state"] == 0x05, devices[wheel]  # CiA 301 heartbeat: operational
     assert devices["bms"]["state"] != "offline", devices["bms"]
-    assert devices["can virtual:diff-drive-bench"]["state"] == "open"
+    # The CAN bus the nodes were reached over: their process's, not a virtual bus of the cart's.
+    (bus,) = [name for name in devices if name.startswith("can ")]
+    assert bus.startswith(("can remote:ws://127.0.0.1:", "can socketcan:vcan0")), devices
+    assert devices[bus]["state"] == "open"
     assert result.summary["fields"]["drive_states"] == "left=enabled right=enabled"

@@ -283,7 +283,8 @@ def test_run_without_a_config_is_a_usage_error_not_an_init_failure(ladder):
 def test_drives_that_do_not_answer_are_one_line_exit_1_and_no_summary(ladder, tmp_path: Path):
     text = (CONFIGS / "diff_drive.bench.toml").read_text()
     config = tmp_path / "no_drives.toml"
-    config.write_text(text[: text.index("[bench]")])  # the bench's bus, and nothing on it
+    cart_part = text[: text.index("[bench]")].replace("${can.interface}", "virtual")
+    config.write_text(cart_part.replace("${can.channel}", "diff-drive-bench"))  # the bench's bus, nothing on it
     result = ladder("run", "diff_drive", "--config", str(config))
     print(result.stderr)
     assert result.returncode == 1, result

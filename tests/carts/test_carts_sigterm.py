@@ -117,10 +117,11 @@ def test_sigterm_zeroes_and_disables_both_canopen_drives_before_exit(
     bus_table = (f'{{ interface = "udp_multicast", channel = "{bus.channel}", '
                  f'options = {{ port = {bus.options["port"]} }} }}')
     bench_config = (CONFIGS / "diff_drive.bench.toml").read_text()
-    virtual_bus = 'bus = { interface = "virtual", channel = "diff-drive-bench" }'
-    assert bench_config.count(virtual_bus) == 2  # the cart's [can] and the simulator's
+    simulator_bus = 'bus = { interface = "virtual", channel = "diff-drive-bench" }'
+    cart_bus = 'bus = { interface = "${can.interface}", channel = "${can.channel}" }'
+    assert bench_config.count(simulator_bus) == 1 and bench_config.count(cart_bus) == 1
     config = tmp_path / "cart.toml"
-    config.write_text(bench_config.replace(virtual_bus, f"bus = {bus_table}"))
+    config.write_text(bench_config.replace(simulator_bus, f"bus = {bus_table}").replace(cart_bus, f"bus = {bus_table}"))
     peers = network_namespace.start_ready_process(
         [sys.executable, "-m", "carts.bench", "peers", "--config", str(config), "--trace"],
         cwd=REPO, name="simulated CiA 402 drives", timeout=20,
