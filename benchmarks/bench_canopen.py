@@ -1,117 +1,472 @@
-"""Benchmark of the CANopen CiA 402 driver on the `virtual` bus (simulated drives in-process).
+"""Benchmark of the CANopen CiA 402 driver's hot path, each figure beside a baseline of the same run.
 
-Prints, each beside a baseline measured in the same run:
+The simulated drives run in a child process (``carts.bench.BenchPeers``, as ``ladder bench``
+runs them): over SocketCAN vcan0 where it is up, else through a hub on 127.0.0.1
+(python-can-remote). CPU is ``time.thread_time()`` of the thread that does the work (user +
+system), so the simulators' reactions and the GIL waits of other threads are not in it.
 
-1. per-tick CPU time of the control loop thread (read + write per drive, one SYNC) for 1, 2 and
-   4 drives at 50 Hz; baseline: a tick that only sends one raw CAN frame;
-2. latency from an UpperIO write in a CartHost cart to the RPDO carrying it on the bus; baseline:
-   one raw frame from one bus object to another;
-3. enable time (SWITCH ON DISABLED -> OPERATION ENABLED) in ticks and ms; baseline: one SDO
-   expedited write round trip.
+1. ``ticks``: per-tick CPU of ``read()`` ×N, ``write()`` ×N and ``send_sync()`` for 1, 2, 4 and 8
+   drives at 50 Hz, and of the network's receive thread (TPDO dispatch) per tick. Baseline: the
+   same frames raw through python-can on the same bus (N RPDOs and one SYNC sent, N TPDOs
+   received and decoded, all in the loop thread), from the same simulated drives. Also the loop
+   thread with the drives in this process on ``virtual`` (their reactions then share it).
+2. ``rates``: a CartHost cart whose Control loop reads, commands and writes N drives and sends
+   SYNC: 8 drives at 100 Hz and 4 drives at 1 kHz. Control lateness (p50, p99 per 2 s window,
+   ticks later than 0.5 ms), the loop thread's and the processes' CPU (% of one core). Baselines:
+   an empty cart at the same rate (the runtime alone) and a cart that moves the same frames raw.
+3. ``latency``: UpperIO write -> the RPDO carrying it on the bus (in process, ``virtual``);
+   baseline: one raw frame from one bus object to another.
+4. ``enable``: SWITCH ON DISABLED -> OPERATION ENABLED in ticks and ms; baseline: one SDO write.
 
-Run: ``.venv/bin/python benchmarks/bench_canopen.py [--seconds 3]`` (short: the machine is shared).
+Run: ``.venv/bin/python benchmarks/bench_canopen.py [--only ticks rates] [--seconds 3]
+[--rate-seconds 10]`` (short runs: the machine is shared; ``uptime`` is printed with each part).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import random
 import statistics
+import struct
+import sys
+import threading
 import time
 import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-import can
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.base import DriveState
-from drivers.canbus import CanBusSettings, open_can_bus
-from drivers.canopen.cia402 import Cia402State
-from drivers.canopen.drive import Cia402Drive
-from drivers.canopen.network import CanOpenNetwork
-from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
-from drivers.canopen.sim import SimulatedCia402Drive, Simulation
-from ladder import CartDefinition, CartHost, LadderLogic, upper_io, use_ladder_logic
+import can  # noqa: E402
+
+from carts.bench import BenchPeers, read_bench_settings  # noqa: E402
+from drivers.base import DriveState  # noqa: E402
+from drivers.canbus import CanBusSettings, open_can_bus  # noqa: E402
+from drivers.canopen.cia402 import Cia402State  # noqa: E402
+from drivers.canopen.drive import Cia402Drive  # noqa: E402
+from drivers.canopen.network import CanOpenNetwork  # noqa: E402
+from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings  # noqa: E402
+from drivers.canopen.sim import SimulatedCia402Drive, Simulation  # noqa: E402
+from ladder import CartDefinition, CartHost, LadderLogic, upper_io, use_ladder_logic  # noqa: E402
 
 TICK_S = 0.02
-# The simulated drives share this process: on a loaded machine their TPDO can come a few ticks
-# late, which the default tpdo_timeout_syncs (3) would call a lost drive. The watch's per-tick
-# cost does not depend on this number.
-TPDO_TIMEOUT_SYNCS = 15
+# TPDOs cross two processes and a hub on a shared machine: a late one is no lost drive here
+# (the freshness watch's per-tick cost does not depend on this number).
+TPDO_TIMEOUT_SYNCS = 30
+RAW_RPDO = struct.Struct("<Hi")  # controlword, target velocity: the drive's default RPDO1
+RAW_TPDO = struct.Struct("<Hi")  # statusword, velocity actual: the drive's default TPDO1
+LATE_MS = 0.5
 
 
-def percentiles(values: list[float]) -> str:
+def percentiles(values: Sequence[float]) -> str:
     ordered = sorted(values)
     p = lambda q: ordered[min(len(ordered) - 1, int(q * len(ordered)))]  # noqa: E731
     return f"p50 {p(0.5) * 1e3:7.3f} ms  p99 {p(0.99) * 1e3:7.3f} ms  max {ordered[-1] * 1e3:7.3f} ms"
 
 
-def bus_settings() -> CanBusSettings:
-    return CanBusSettings(interface="virtual", channel=f"bench-{uuid.uuid4().hex[:8]}")
+def load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} cores"
 
 
-def setup(count: int) -> tuple[Simulation, CanOpenNetwork, list[Cia402Drive]]:
-    settings = bus_settings()
-    simulation = Simulation(open_can_bus(settings)).start()
-    for node in range(1, count + 1):
-        simulation.add(SimulatedCia402Drive(node))
-    network = CanOpenNetwork(CanOpenNetworkSettings(bus=settings))
+def thread_cpu(thread: threading.Thread | int) -> float:
+    """CPU seconds (user + system) a thread of this process used so far."""
+    ident = thread if isinstance(thread, int) else thread.ident
+    return time.clock_gettime(time.pthread_getcpuclockid(ident))
+
+
+def process_cpu(pid: int) -> float:
+    """User + system CPU seconds of a process so far, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def receive_thread(network: CanOpenNetwork) -> threading.Thread:
+    """The python-can notifier thread that dispatches the network's frames."""
+    readers = [reader for reader in network.network.notifier._readers if isinstance(reader, threading.Thread)]
+    assert len(readers) == 1, readers
+    return readers[0]
+
+
+# --- simulated drives in a child process --------------------------------------------------------
+
+
+class ChildDrives:
+    """``count`` simulated CiA 402 drives (nodes 1..count) in a child process, as a bench runs them."""
+
+    def __init__(self, count: int) -> None:
+        cart_config = {"can": {"bus": {"interface": "${sim.interface}", "channel": "${sim.channel}"}}}
+        table = {
+            "simulators_in": "auto",
+            "simulator": [{"kind": "canopen", "name": "sim", "drives": list(range(1, count + 1)),
+                           "bus": {"interface": "virtual", "channel": f"bench-{uuid.uuid4().hex[:8]}"}}],
+        }
+        settings = read_bench_settings(table, "bench_canopen", cart_config)
+        self.peers = BenchPeers(settings, cart_config, "bench_canopen").start()
+        assert self.peers.child_pid is not None, self.peers.where
+        self.bus = CanBusSettings(**self.peers.substitute(cart_config)["can"]["bus"])
+
+    @property
+    def pid(self) -> int:
+        return self.peers.child_pid
+
+    def stop(self) -> None:
+        self.peers.stop()
+
+
+def open_drives(bus: CanBusSettings, count: int) -> tuple[CanOpenNetwork, list[Cia402Drive]]:
+    network = CanOpenNetwork(CanOpenNetworkSettings(bus=bus))
     network.open()
-    drives = [
-        Cia402Drive(network, Cia402DriveSettings(node_id=node, tpdo_timeout_syncs=TPDO_TIMEOUT_SYNCS))
-        for node in range(1, count + 1)
-    ]
+    drives = [Cia402Drive(network, Cia402DriveSettings(node_id=node, tpdo_timeout_syncs=TPDO_TIMEOUT_SYNCS))
+              for node in range(1, count + 1)]
     for drive in drives:
         drive.open()
-    return simulation, network, drives
+    return network, drives
 
 
-def teardown(simulation: Simulation, network: CanOpenNetwork, drives: list[Cia402Drive]) -> None:
+def close_drives(network: CanOpenNetwork, drives: list[Cia402Drive]) -> None:
     for drive in drives:
         drive.close()
     network.close()
-    simulation.stop()
 
 
-def run_ticks(ticks: int, body) -> list[float]:
-    """Run ``body`` at 50 Hz to absolute deadlines; the loop thread's CPU time per tick."""
+def run_ticks(ticks: int, period_s: float, body: Callable[[], Any]) -> list[float]:
+    """Run ``body`` every ``period_s`` to absolute deadlines; its CPU time per tick."""
     costs = []
     next_due = time.monotonic()
     for _ in range(ticks):
         started = time.thread_time()
         body()
         costs.append(time.thread_time() - started)
-        next_due += TICK_S
+        next_due += period_s
         delay = next_due - time.monotonic()
         if delay > 0:
             time.sleep(delay)
     return costs
 
 
-def bench_tick_cpu(seconds: float) -> None:
-    ticks = int(seconds / TICK_S)
-    print(f"1. per-tick CPU time of the loop thread at 50 Hz ({ticks} ticks each)")
-    settings = bus_settings()
-    bus = open_can_bus(settings)
-    frame = can.Message(arbitration_id=0x201, data=bytes(7), is_extended_id=False)
-    baseline = run_ticks(ticks, lambda: bus.send(frame))
-    bus.shutdown()
-    print(f"   baseline, one raw frame per tick: {percentiles(baseline)}")
-    for count in (1, 2, 4):
-        simulation, network, drives = setup(count)
+class RawFrames:
+    """The frames of N drives moved raw through python-can: the cheapest way to do a tick's I/O."""
+
+    def __init__(self, bus: can.BusABC, count: int) -> None:
+        self.bus = bus
+        self.count = count
+        self.rpdos = [can.Message(arbitration_id=0x200 + node, data=bytes(RAW_RPDO.size), is_extended_id=False)
+                      for node in range(1, count + 1)]
+        self.sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        self.received = 0
+        self.latest = [(0, 0)] * (count + 1)
+
+    def start_nodes(self) -> None:
+        """NMT start all nodes (their default TPDO1 answers SYNC) and wait for the first TPDOs."""
+        self.bus.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))
+        deadline = time.monotonic() + 10.0
+        seen: set[int] = set()
+        while len(seen) < self.count:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"raw baseline: TPDOs came from {sorted(seen)} only")
+            self.bus.send(self.sync)
+            message = self.bus.recv(0.05)
+            while message is not None:
+                if 0x181 <= message.arbitration_id <= 0x180 + self.count:
+                    seen.add(message.arbitration_id)
+                message = self.bus.recv(0.005)
+        while self.bus.recv(0.05) is not None:
+            pass
+
+    def tick(self) -> None:
+        """Everything in the calling thread: take the TPDOs that came, send the RPDOs and SYNC."""
+        bus = self.bus
+        high = 0x180 + self.count
+        message = bus.recv(0)
+        while message is not None:
+            if 0x180 < message.arbitration_id <= high:
+                self.latest[message.arbitration_id - 0x180] = RAW_TPDO.unpack_from(message.data)
+                self.received += 1
+            message = bus.recv(0)
+        self.send()
+
+    def send(self) -> None:
+        bus = self.bus
+        for rpdo in self.rpdos:
+            RAW_RPDO.pack_into(rpdo.data, 0, 0x0F, 1000)
+            bus.send(rpdo)
+        bus.send(self.sync)
+
+    def on_message_received(self, message: can.Message) -> None:
+        """A python-can listener: decode a TPDO (on a notifier thread, as the driver receives)."""
+        if 0x180 < message.arbitration_id <= 0x180 + self.count:
+            self.latest[message.arbitration_id - 0x180] = RAW_TPDO.unpack_from(message.data)
+            self.received += 1
+
+
+def raw_ticks(bus_settings: CanBusSettings, count: int, ticks: int, period_s: float) -> tuple[list[float], list[float], float]:
+    """The raw baseline, both ways: all in the loop thread (its cost per tick), and sending in the
+    loop thread with a python-can Notifier thread receiving (loop cost per tick, receive thread
+    cost per tick)."""
+    bus = open_can_bus(bus_settings)
+    try:
+        raw = RawFrames(bus, count)
+        raw.start_nodes()
+        one_thread = run_ticks(ticks, period_s, raw.tick)
+        if abs(raw.received / ticks - count) > 0.05 * count:
+            print(f"   (raw, one thread: {raw.received / ticks:.2f} TPDOs a tick for {count} drives)")
+        raw.received = 0
+        notifier = can.Notifier(bus, [raw.on_message_received], timeout=1.0)
+        try:
+            (receiver,) = [reader for reader in notifier._readers if isinstance(reader, threading.Thread)]
+            received_before = thread_cpu(receiver)
+            sending = run_ticks(ticks, period_s, raw.send)
+            receiving = (thread_cpu(receiver) - received_before) / ticks
+        finally:
+            notifier.stop()
+        if abs(raw.received / ticks - count) > 0.05 * count:
+            print(f"   (raw, notifier: {raw.received / ticks:.2f} TPDOs a tick for {count} drives)")
+        return one_thread, sending, receiving
+    finally:
+        bus.shutdown()
+
+
+@dataclass
+class DriverTicks:
+    loop: list[float] = field(default_factory=list)
+    read: list[float] = field(default_factory=list)
+    write: list[float] = field(default_factory=list)
+    sync: list[float] = field(default_factory=list)
+    receive_per_tick: float = 0.0
+
+
+def driver_ticks(network: CanOpenNetwork, drives: list[Cia402Drive], ticks: int, period_s: float) -> DriverTicks:
+    for drive in drives:
+        drive.enable()
+        drive.set_velocity(1000.0)
+    deadline = time.monotonic() + 10.0
+    while not all(drive.state is DriveState.ENABLED for drive in drives):
+        if time.monotonic() > deadline:
+            raise SystemExit(f"drives did not enable: {[drive.state for drive in drives]}")
+        run_ticks(1, period_s, lambda: (*(d.read() for d in drives), *(d.write() for d in drives), network.send_sync()))
+    result = DriverTicks()
+    clock = time.thread_time
+
+    def tick() -> None:
+        started = clock()
         for drive in drives:
-            drive.enable()
-            drive.set_velocity(1000.0)
+            drive.read()
+        read_done = clock()
+        for drive in drives:
+            drive.write()
+        write_done = clock()
+        network.send_sync()
+        done = clock()
+        result.read.append(read_done - started)
+        result.write.append(write_done - read_done)
+        result.sync.append(done - write_done)
 
-        def tick() -> None:
-            for drive in drives:
-                drive.read()
-            for drive in drives:
-                drive.write()
-            network.send_sync()
+    receiver = receive_thread(network)
+    received_before = thread_cpu(receiver)
+    result.loop = run_ticks(ticks, period_s, tick)
+    result.receive_per_tick = (thread_cpu(receiver) - received_before) / ticks
+    assert all(drive.state is DriveState.ENABLED for drive in drives), [d.diagnostics() for d in drives]
+    return result
 
-        costs = run_ticks(ticks, tick)
-        assert all(drive.state is DriveState.ENABLED for drive in drives)
-        print(f"   {count} drive(s):                       {percentiles(costs)}")
-        teardown(simulation, network, drives)
+
+def microseconds(values: Sequence[float]) -> str:
+    return f"{statistics.median(values) * 1e6:6.1f}"
+
+
+def bench_tick_cpu(seconds: float, counts: Sequence[int]) -> None:
+    ticks = int(seconds / TICK_S)
+    print(f"1. per-tick CPU at 50 Hz ({ticks} ticks each), drives in a child process; {load()}")
+    print("   median µs per tick (rx: the receive thread's mean). raw: the same frames through python-can,")
+    print("   sent in the loop thread and received + decoded by a python-can Notifier thread (as the driver")
+    print("   does); 'raw 1 thread': also received in the loop thread, drained once a tick")
+    print(f"   {'drives':>6} {'bus':>7} | {'raw':>5} {'rx':>5} {'total':>6} | {'read':>5} {'write':>5} {'sync':>5} "
+          f"{'loop':>5} {'rx':>5} {'total':>6} | {'loop':>5} {'total':>5} | {'raw 1 thread':>12} | "
+          f"{'in-process virtual':>18}")
+    print(f"   {'':>6} {'':>7} | {'raw frames':^18} | {'driver':^39} | {'driver/raw':^11} | {'':>12} | {'loop':>18}")
+    for count in counts:
+        child = ChildDrives(count)
+        try:
+            one_thread, raw_loop, raw_receive = raw_ticks(child.bus, count, ticks, TICK_S)
+            network, drives = open_drives(child.bus, count)
+            try:
+                driven = driver_ticks(network, drives, ticks, TICK_S)
+            finally:
+                close_drives(network, drives)
+        finally:
+            child.stop()
+        virtual = in_process_virtual_ticks(count, ticks)
+        raw_total = statistics.median(raw_loop) + raw_receive
+        loop = statistics.median(driven.loop)
+        total = loop + driven.receive_per_tick
+        print(f"   {count:>6} {child.bus.interface:>7} | {microseconds(raw_loop)[1:]} {raw_receive * 1e6:5.1f} "
+              f"{raw_total * 1e6:6.1f} | {microseconds(driven.read)[1:]} {microseconds(driven.write)[1:]} "
+              f"{microseconds(driven.sync)[1:]} {microseconds(driven.loop)[1:]} {driven.receive_per_tick * 1e6:5.1f} "
+              f"{total * 1e6:6.1f} | {loop / statistics.median(raw_loop):5.2f} {total / raw_total:5.2f} | "
+              f"{microseconds(one_thread):>12} | {microseconds(virtual):>18}")
+    print("   goal: driver/raw <= 1.5")
+
+
+def in_process_virtual_ticks(count: int, ticks: int) -> list[float]:
+    """The loop thread with the simulated drives in this process on ``virtual`` (the old bench)."""
+    bus = CanBusSettings(interface="virtual", channel=f"bench-{uuid.uuid4().hex[:8]}")
+    simulation = Simulation(open_can_bus(bus)).start()
+    for node in range(1, count + 1):
+        simulation.add(SimulatedCia402Drive(node))
+    try:
+        network, drives = open_drives(bus, count)
+        try:
+            return driver_ticks(network, drives, ticks, TICK_S).loop
+        finally:
+            close_drives(network, drives)
+    finally:
+        simulation.stop()
+
+
+# --- carts at rate ---------------------------------------------------------------------------------
+
+
+def rate_cart(kind: str, count: int, interval_ms: float) -> type[CartDefinition]:
+    """A cart whose Control loop does nothing (``empty``), moves N drives' frames raw (``raw``), or
+    reads, commands and writes N drives and sends SYNC (``driver``)."""
+
+    class RateCart(CartDefinition):
+        rpm_command = upper_io(1000.0)
+
+        def init(self) -> None:
+            self.network = None
+            self.raw = None
+            if kind == "empty":
+                return
+            bus = CanBusSettings(**self.config["bus"])
+            if kind == "raw":
+                self.raw_bus = open_can_bus(bus)
+                self.raw = RawFrames(self.raw_bus, count)
+                self.raw.start_nodes()
+                return
+            self.network, self.drives = open_drives(bus, count)
+            for drive in self.drives:
+                drive.enable()
+
+        def shutdown(self) -> None:
+            if self.network is not None:
+                close_drives(self.network, self.drives)
+            if self.raw is not None:
+                self.raw_bus.shutdown()
+
+        @use_ladder_logic(interval_ms=interval_ms, timeout_interval=None)
+        class Control(LadderLogic["RateCart"]):
+            def operation(self, iteration: int) -> None:
+                cart = self.cart
+                if cart.raw is not None:
+                    cart.raw.tick()
+                elif cart.network is not None:
+                    drives = cart.drives
+                    for drive in drives:
+                        drive.read()
+                    rpm = cart.rpm_command
+                    for drive in drives:
+                        drive.set_velocity(rpm)
+                        drive.write()
+                    cart.network.send_sync()
+
+    RateCart.__name__ = f"{kind.capitalize()}RateCart"
+    return RateCart
+
+
+@dataclass
+class RateRun:
+    ticks: int
+    window_p50_ms: list[float]
+    window_p99_ms: list[float]
+    late_share: float  # ticks later than LATE_MS
+    max_ms: float
+    loop_percent: float
+    process_percent: float
+    receive_percent: float | None
+    simulators_percent: float | None
+    drive_states: str
+
+
+def late_share(before: Sequence[int], after: Sequence[int]) -> tuple[int, float]:
+    """Ticks between two histogram snapshots, and the share of them later than LATE_MS."""
+    from ladder.stats import HISTOGRAM_BOUNDS_S
+
+    counts = [b - a for a, b in zip(before, after)]
+    total = sum(counts)
+    index = HISTOGRAM_BOUNDS_S.index(LATE_MS / 1000)
+    return total, (sum(counts[index + 1:]) / total if total else 0.0)
+
+
+def run_rate_cart(kind: str, count: int, interval_ms: float, seconds: float, child: ChildDrives | None,
+                  warmup_s: float = 2.0) -> RateRun:
+    config = {"bus": child.bus.to_mapping()} if child is not None else {}
+    with CartHost(rate_cart(kind, count, interval_ms), config) as host:
+        (runner,) = [runner for runner in host.runners if runner.name == "Control"]
+        time.sleep(warmup_s)  # a benchmark's fixed warm-up (first ticks, enabling), not a sync
+        cart = host.cart
+        network = getattr(cart, "network", None)
+        receiver = receive_thread(network) if network is not None else None
+        histogram = host.stats()["Control"].lateness.histogram
+        loop_cpu, own_cpu = thread_cpu(runner.thread_ident), time.process_time()
+        receive_cpu = thread_cpu(receiver) if receiver else 0.0
+        child_cpu = process_cpu(child.pid) if child is not None else 0.0
+        started = time.monotonic()
+        windows = []
+        window_s = 2048 * interval_ms / 1000  # the runtime's lateness window
+        end = started + seconds
+        while time.monotonic() < end:
+            time.sleep(min(max(window_s, 0.5), end - time.monotonic()))
+            windows.append(host.stats()["Control"].lateness)
+        wall = time.monotonic() - started
+        loop_cpu = thread_cpu(runner.thread_ident) - loop_cpu
+        own_cpu = time.process_time() - own_cpu
+        receive_cpu = thread_cpu(receiver) - receive_cpu if receiver else None
+        child_cpu = process_cpu(child.pid) - child_cpu if child is not None else None
+        final = host.stats()["Control"]
+        ticks, share = late_share(histogram, final.lateness.histogram)
+        states = " ".join(drive.state.value for drive in cart.drives) if network is not None else "-"
+    return RateRun(
+        ticks=ticks, window_p50_ms=[w.p50_ms for w in windows], window_p99_ms=[w.p99_ms for w in windows],
+        late_share=share, max_ms=final.lateness.max_ms, loop_percent=100 * loop_cpu / wall,
+        process_percent=100 * own_cpu / wall,
+        receive_percent=None if receive_cpu is None else 100 * receive_cpu / wall,
+        simulators_percent=None if child_cpu is None else 100 * child_cpu / wall, drive_states=states,
+    )
+
+
+def bench_rates(seconds: float, cases: Sequence[tuple[int, float]], repeat: int) -> None:
+    print(f"2. carts at rate ({seconds:g} s each after a 2 s warm-up), drives in a child process; {load()}")
+    print(f"   {'':27} {'loop %':>6} {'rx %':>5} {'cart %':>6} {'sims %':>6} | {'late p50':>8} "
+          f"{'p99 (worst window)':>18} {'>0.5 ms':>8} {'max ms':>7} {'ticks':>6}  drives")
+    for count, interval_ms in cases:
+        rate = 1000 / interval_ms
+        goal = {(8, 10.0): "loop <= 5 % of one core", (4, 1.0): "loop <= 15 % of one core, p99 <= 0.5 ms"}
+        for attempt in range(repeat):
+            child = ChildDrives(count)
+            try:
+                rows = [("empty cart (runtime alone)", run_rate_cart("empty", 0, interval_ms, seconds, None)),
+                        ("raw frames", run_rate_cart("raw", count, interval_ms, seconds, child))]
+                child.stop()
+                child = ChildDrives(count)
+                rows.append(("driver", run_rate_cart("driver", count, interval_ms, seconds, child)))
+            finally:
+                child.stop()
+            print(f"   {count} drives at {rate:g} Hz, run {attempt + 1}/{repeat}; {load()}; goal: "
+                  f"{goal.get((count, interval_ms), '-')}")
+            for label, row in rows:
+                receive = "" if row.receive_percent is None else f"{row.receive_percent:5.1f}"
+                sims = "" if row.simulators_percent is None else f"{row.simulators_percent:6.1f}"
+                print(f"   {'  ' + label:27} {row.loop_percent:6.1f} {receive:>5} {row.process_percent:6.1f} "
+                      f"{sims:>6} | {statistics.median(row.window_p50_ms):8.3f} "
+                      f"{statistics.median(row.window_p99_ms):9.3f} ({max(row.window_p99_ms):6.3f}) "
+                      f"{100 * row.late_share:7.2f}% {row.max_ms:7.2f} {row.ticks:>6}  {row.drive_states}")
+
+
+# --- latency and enable (drives in this process, virtual) ---------------------------------------
 
 
 class LatencyCart(CartDefinition):
@@ -143,8 +498,8 @@ class LatencyCart(CartDefinition):
 
 
 def bench_latency(samples: int) -> None:
-    print(f"2. UpperIO write -> RPDO on the bus ({samples} samples, random phase)")
-    settings = bus_settings()
+    print(f"3. UpperIO write -> RPDO on the bus ({samples} samples, random phase)")
+    settings = CanBusSettings(interface="virtual", channel=f"bench-{uuid.uuid4().hex[:8]}")
     sender, receiver = open_can_bus(settings), open_can_bus(settings)
     raw = []
     for _ in range(samples):
@@ -183,8 +538,11 @@ def bench_latency(samples: int) -> None:
 
 
 def bench_enable(repetitions: int) -> None:
-    print(f"3. enable time, SWITCH ON DISABLED -> OPERATION ENABLED ({repetitions} times)")
-    simulation, network, drives = setup(1)
+    print(f"4. enable time, SWITCH ON DISABLED -> OPERATION ENABLED ({repetitions} times)")
+    settings = CanBusSettings(interface="virtual", channel=f"bench-{uuid.uuid4().hex[:8]}")
+    simulation = Simulation(open_can_bus(settings)).start()
+    simulation.add(SimulatedCia402Drive(1))
+    network, drives = open_drives(settings, 1)
     drive = drives[0]
     node = network.remote_node(1, None)
     sdo = []
@@ -193,35 +551,49 @@ def bench_enable(repetitions: int) -> None:
         node.sdo.download(0x6083, 0, (6000).to_bytes(4, "little"))
         sdo.append(time.perf_counter() - started)
     print(f"   baseline, one SDO write round trip: {percentiles(sdo)}")
+    tick = lambda: (drive.read(), drive.write(), network.send_sync())  # noqa: E731
     ticks_needed, times = [], []
     for _ in range(repetitions):
         drive.disable()  # to READY TO SWITCH ON, then quick stop lands in SWITCH ON DISABLED
-        run_ticks(4, lambda: (drive.read(), drive.write(), network.send_sync()))
+        run_ticks(4, TICK_S, tick)
         drive.quick_stop()
-        run_ticks(4, lambda: (drive.read(), drive.write(), network.send_sync()))
+        run_ticks(4, TICK_S, tick)
         drive.read()
         assert drive.cia402_state is Cia402State.SWITCH_ON_DISABLED
         drive.enable()
         started = time.perf_counter()
         count = 0
         while drive.state is not DriveState.ENABLED and count < 50:
-            run_ticks(1, lambda: (drive.read(), drive.write(), network.send_sync()))
+            run_ticks(1, TICK_S, tick)
             drive.read()
             count += 1
         times.append(time.perf_counter() - started)
         ticks_needed.append(count)
     print(f"   enable: {min(ticks_needed)}..{max(ticks_needed)} ticks; {percentiles(times)}")
-    teardown(simulation, network, drives)
+    close_drives(network, drives)
+    simulation.stop()
+
+
+PARTS = ("ticks", "rates", "latency", "enable")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=3.0, help="length of each CPU run")
+    parser.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), help="the parts to run")
+    parser.add_argument("--seconds", type=float, default=3.0, help="length of each per-tick CPU run")
+    parser.add_argument("--drives", type=int, nargs="+", default=[1, 2, 4, 8], help="drive counts of part 1")
+    parser.add_argument("--rate-seconds", type=float, default=10.0, help="length of each cart run of part 2")
+    parser.add_argument("--repeat", type=int, default=1, help="runs of each case of part 2")
     parser.add_argument("--samples", type=int, default=60)
     arguments = parser.parse_args()
-    bench_tick_cpu(arguments.seconds)
-    bench_latency(arguments.samples)
-    bench_enable(10)
+    if "ticks" in arguments.only:
+        bench_tick_cpu(arguments.seconds, arguments.drives)
+    if "rates" in arguments.only:
+        bench_rates(arguments.rate_seconds, [(8, 10.0), (4, 1.0)], arguments.repeat)
+    if "latency" in arguments.only:
+        bench_latency(arguments.samples)
+    if "enable" in arguments.only:
+        bench_enable(10)
 
 
 if __name__ == "__main__":

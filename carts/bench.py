@@ -744,6 +744,12 @@ class BenchPeers:
         return reply
 
     @property
+    def child_pid(self) -> int | None:
+        """The process id of the simulators' child process, None when none runs."""
+        child = self._child
+        return child.pid if child is not None and child.poll() is None else None
+
+    @property
     def vocabulary(self) -> BenchVocabulary:
         """The devices, faults and observable keys of this bench's simulators."""
         return BenchVocabulary(self.settings.simulators, self.cart_config)

@@ -126,6 +126,7 @@ from drivers.canopen.network import (
     CanOpenNetwork,
     EmergencyMessage,
     NodeSupervisor,
+    PdoFrame,
     WrongDeviceError,
     check_vendor_and_product,
     configure_pdo,
@@ -324,6 +325,7 @@ class Cia402Drive(CommandedDrive):
         self._online = False
         self._online_since = 0.0
         self._rpdo: struct.Struct | None = None
+        self._rpdo_frame: PdoFrame | None = None  # the RPDO's message, made once at open()
         self._rpdo_has_mode = False
         self._tpdo: struct.Struct | None = None
         self._tpdo_has_mode = False
@@ -438,6 +440,7 @@ class Cia402Drive(CommandedDrive):
         self._rpdo = struct.Struct(
             "<" + "".join(struct_code(object_dictionary, index, who) for index in rpdo_objects)
         )
+        self._rpdo_frame = self.network.pdo_frame(self._rpdo_cob_id, self._rpdo)
         self._tpdo = struct.Struct(
             "<" + "".join(struct_code(object_dictionary, index, who) for index in tpdo_objects)
         )
@@ -599,7 +602,9 @@ class Cia402Drive(CommandedDrive):
     def _on_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
         self._latest_tpdo = (bytes(data), time.monotonic())
         self._stats["tpdo_received"] += 1
-        self._tpdo_received.set()
+        received = self._tpdo_received  # waited on by close() only: set() takes a lock each time
+        if not received.is_set():
+            received.set()
 
     def _on_second_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
         self._latest_second_tpdo = (bytes(data), time.monotonic())
@@ -624,7 +629,8 @@ class Cia402Drive(CommandedDrive):
             return
         latest = self._latest_tpdo
         if latest is not None and latest[1] >= self._online_since:
-            values = self._tpdo.unpack(latest[0][: self._tpdo.size]) if len(latest[0]) >= self._tpdo.size else None
+            layout = self._tpdo
+            values = layout.unpack_from(latest[0]) if len(latest[0]) >= layout.size else None
             if values is None:
                 self._stats["short_tpdo"] += 1
             else:
@@ -832,11 +838,15 @@ class Cia402Drive(CommandedDrive):
 
     def _send_rpdo(self, controlword: int, target: int) -> None:
         low, high = self._target_range
-        target = max(low, min(high, target))
-        values: tuple[int, ...] = (controlword, target)
+        if target < low:
+            target = low
+        elif target > high:
+            target = high
         if self._rpdo_has_mode:
-            values += (self._mode_number_sent,)
-        if self.network.send(self._rpdo_cob_id, self._rpdo.pack(*values)):
+            sent = self.network.send_pdo(self._rpdo_frame, controlword, target, self._mode_number_sent)
+        else:
+            sent = self.network.send_pdo(self._rpdo_frame, controlword, target)
+        if sent:
             self._stats["rpdo_sent"] += 1
             self._last_controlword = controlword
         else:

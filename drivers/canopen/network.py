@@ -49,10 +49,15 @@ Identity: :func:`reset_communication` runs an identity check before anything is 
 node (before the NMT reset itself when the node already answers SDO), so a wrong device at a
 configured node id is refused untouched (:class:`WrongDeviceError`).
 
-Bus errors: :meth:`send` and :meth:`send_sync` swallow ``can.CanError`` and ``OSError`` and count
+Bus errors: :meth:`send`, :meth:`send_pdo` and :meth:`send_sync` swallow ``can.CanError`` and
+``OSError`` and count
 them in :meth:`diagnostics`; a run of failed sends is one fault episode (WARNING at the first,
 INFO with the count at the next frame sent), so a bus fault never raises into a loop thread nor
 floods the log. A drive whose bus is gone goes OFFLINE when its heartbeats stop.
+
+The per-tick frames (each drive's RPDO, the SYNC) are :class:`PdoFrame` objects made once: a tick
+packs the values into the frame's message in place and hands it to the bus (no ``can.Message``
+built per frame, nothing logged while sends succeed).
 """
 
 from __future__ import annotations
@@ -100,6 +105,28 @@ _UNSIGNED32 = struct.Struct("<I")
 
 #: ``on_change(lost, reason)``: lost True with why, or False with how it came back.
 SupervisionCallback = Callable[[bool, str], None]
+
+_NO_DATA = struct.Struct("")
+SYNC_COB_ID = 0x080
+
+
+class PdoFrame:
+    """A frame sent every tick (a PDO, SYNC): its ``can.Message`` is made once and its data packed
+    in place by :meth:`CanOpenNetwork.send_pdo`, so a tick allocates no message.
+
+    The message object is sent again and again: a bus wrapper that keeps sent messages (a
+    recorder) must copy them.
+    """
+
+    __slots__ = ("can_id", "layout", "message", "data")
+
+    def __init__(self, can_id: int, layout: struct.Struct) -> None:
+        self.can_id = can_id
+        self.layout = layout
+        self.message = can.Message(
+            arbitration_id=can_id, is_extended_id=can_id > 0x7FF, data=bytes(layout.size)
+        )
+        self.data = self.message.data  # a bytearray of layout.size bytes
 
 
 class WrongDeviceError(DriverError):
@@ -446,6 +473,7 @@ class CanOpenNetwork:
         # time.monotonic() just before each of the last SYNC_HISTORY SYNCs that went out.
         self._sync_times = [0.0] * SYNC_HISTORY
         self._sync_period: float | None = None  # the median interval between them
+        self._sync_frame = PdoFrame(SYNC_COB_ID, _NO_DATA)
 
     @property
     def description(self) -> str:
@@ -588,16 +616,43 @@ class CanOpenNetwork:
         try:
             network.send_message(can_id, data)
         except (can.CanError, OSError, RuntimeError) as error:
-            self.send_errors += 1
-            self.last_send_error = f"{type(error).__name__}: {error}"
-            self._send_failures.occurred(
-                f"send of 0x{can_id:03X} failed: {self.last_send_error}", kind="failed send"
-            )
-            return False
+            return self._send_failed(can_id, error)
         self.frames_sent += 1
         if self._send_failures.active:
             self._send_failures.ended(f"ended: 0x{can_id:03X} sent")
         return True
+
+    def pdo_frame(self, can_id: int, layout: struct.Struct) -> PdoFrame:
+        """A frame for :meth:`send_pdo`: ``layout`` packs its data (``struct.Struct("")``: none)."""
+        return PdoFrame(can_id, layout)
+
+    def send_pdo(self, frame: PdoFrame, *values: int) -> bool:
+        """Pack ``values`` into ``frame`` and send it, as :meth:`send` does (bus errors counted,
+        never raised), without building a message: the hot path of a tick. Values the layout
+        cannot hold raise ``struct.error`` (a caller's bug, not a bus fault)."""
+        network = self.network
+        if network is None:
+            return False
+        try:
+            with network.send_lock:  # the frame's bytes are shared: packed and sent in one go
+                if values:
+                    frame.layout.pack_into(frame.data, 0, *values)
+                network.bus.send(frame.message)
+            network.check()  # a receive thread that died is an error here, as in send()
+        except (can.CanError, OSError, RuntimeError) as error:
+            return self._send_failed(frame.can_id, error)
+        self.frames_sent += 1
+        if self._send_failures.active:
+            self._send_failures.ended(f"ended: 0x{frame.can_id:03X} sent")
+        return True
+
+    def _send_failed(self, can_id: int, error: BaseException) -> bool:
+        self.send_errors += 1
+        self.last_send_error = f"{type(error).__name__}: {error}"
+        self._send_failures.occurred(
+            f"send of 0x{can_id:03X} failed: {self.last_send_error}", kind="failed send"
+        )
+        return False
 
     def send_nmt(self, command: int, node_id: int) -> bool:
         """Send an NMT command to one node (0: all nodes)."""
@@ -606,11 +661,13 @@ class CanOpenNetwork:
     def send_sync(self) -> bool:
         """Send one SYNC (call once per control tick, after the drives' ``write()``)."""
         stamp = time.monotonic()  # before the send: an answer to this SYNC always comes later
-        sent = self.send(0x080, b"")
+        sent = self.send_pdo(self._sync_frame)
         if sent:
-            self._sync_times[self.syncs_sent % SYNC_HISTORY] = stamp
-            self.syncs_sent += 1
-            if self.syncs_sent % SYNC_HISTORY == 0 or self.syncs_sent in (4, 8, 16, 32):
+            syncs = self.syncs_sent
+            self._sync_times[syncs % SYNC_HISTORY] = stamp
+            syncs += 1
+            self.syncs_sent = syncs
+            if syncs % SYNC_HISTORY == 0 or syncs in (4, 8, 16, 32):
                 self._measure_sync_period()
         return sent
 
