@@ -634,7 +634,9 @@ class BenchPeers:
                     remote.append(simulator)
                     self._hubs[simulator.name] = "127.0.0.1"
             else:
-                (logger.warning if mode == "process" else logger.info)(
+                level = logging.WARNING if mode == "process" else logging.INFO
+                logger.log(
+                    level,
                     "simulator %s runs in the cart's process: the cart names its bus %s:%s itself "
                     "(${%s.interface} / ${%s.channel} would let it run in a process of its own)",
                     simulator.name, simulator.bus.get("interface"), simulator.bus.get("channel"),

@@ -474,6 +474,9 @@ class CanOpenNetwork:
         self._sync_times = [0.0] * SYNC_HISTORY
         self._sync_period: float | None = None  # the median interval between them
         self._sync_frame = PdoFrame(SYNC_COB_ID, _NO_DATA)
+        #: time.monotonic() just before the latest SYNC went out (0.0: none yet). A PDO received
+        #: after it answered it: :meth:`pdo_silence` has nothing to say then.
+        self.last_sync_at = 0.0
 
     @property
     def description(self) -> str:
@@ -665,6 +668,7 @@ class CanOpenNetwork:
         if sent:
             syncs = self.syncs_sent
             self._sync_times[syncs % SYNC_HISTORY] = stamp
+            self.last_sync_at = stamp
             syncs += 1
             self.syncs_sent = syncs
             if syncs % SYNC_HISTORY == 0 or syncs in (4, 8, 16, 32):
