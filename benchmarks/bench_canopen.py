@@ -11,8 +11,9 @@ system), so the simulators' reactions and the GIL waits of other threads are not
    received and decoded, all in the loop thread), from the same simulated drives. Also the loop
    thread with the drives in this process on ``virtual`` (their reactions then share it).
 2. ``rates``: a CartHost cart whose Control loop reads, commands and writes N drives and sends
-   SYNC: 8 drives at 100 Hz and 4 drives at 1 kHz. Control lateness (p50, p99 per 2 s window,
-   ticks later than 0.5 ms), the loop thread's and the processes' CPU (% of one core). Baselines:
+   SYNC: 8 drives at 100 Hz and 4 drives at 1 kHz. Control lateness (p50 and p99 of the runtime's
+   window of 2048 ticks, sampled; the bucket of the run's histogram holding its p99; ticks later
+   than 0.5 ms), the loop thread's and the processes' CPU (% of one core). Baselines:
    an empty cart at the same rate (the runtime alone) and a cart that moves the same frames raw.
 3. ``latency``: UpperIO write -> the RPDO carrying it on the bus (in process, ``virtual``);
    baseline: one raw frame from one bus object to another.
@@ -53,9 +54,10 @@ from drivers.canopen.sim import SimulatedCia402Drive, Simulation  # noqa: E402
 from ladder import CartDefinition, CartHost, LadderLogic, upper_io, use_ladder_logic  # noqa: E402
 
 TICK_S = 0.02
-# TPDOs cross two processes and a hub on a shared machine: a late one is no lost drive here
-# (the freshness watch's per-tick cost does not depend on this number).
+# TPDOs and heartbeats cross two processes and a hub on a shared machine: a late one is no lost
+# drive here (the supervision's per-tick cost does not depend on these numbers).
 TPDO_TIMEOUT_SYNCS = 30
+HEARTBEAT_TIMEOUT_MS = 1000
 RAW_RPDO = struct.Struct("<Hi")  # controlword, target velocity: the drive's default RPDO1
 RAW_TPDO = struct.Struct("<Hi")  # statusword, velocity actual: the drive's default TPDO1
 LATE_MS = 0.5
@@ -120,7 +122,8 @@ class ChildDrives:
 def open_drives(bus: CanBusSettings, count: int) -> tuple[CanOpenNetwork, list[Cia402Drive]]:
     network = CanOpenNetwork(CanOpenNetworkSettings(bus=bus))
     network.open()
-    drives = [Cia402Drive(network, Cia402DriveSettings(node_id=node, tpdo_timeout_syncs=TPDO_TIMEOUT_SYNCS))
+    drives = [Cia402Drive(network, Cia402DriveSettings(node_id=node, tpdo_timeout_syncs=TPDO_TIMEOUT_SYNCS,
+                                                       heartbeat_timeout_ms=HEARTBEAT_TIMEOUT_MS))
               for node in range(1, count + 1)]
     for drive in drives:
         drive.open()
@@ -383,6 +386,7 @@ class RateRun:
     window_p50_ms: list[float]
     window_p99_ms: list[float]
     late_share: float  # ticks later than LATE_MS
+    p99_bucket: str  # the lateness histogram's bucket holding the p99 of the whole run, ms
     max_ms: float
     loop_percent: float
     process_percent: float
@@ -391,14 +395,23 @@ class RateRun:
     drive_states: str
 
 
-def late_share(before: Sequence[int], after: Sequence[int]) -> tuple[int, float]:
-    """Ticks between two histogram snapshots, and the share of them later than LATE_MS."""
+def late_share(before: Sequence[int], after: Sequence[int]) -> tuple[int, float, str]:
+    """Ticks between two histogram snapshots, the share of them later than LATE_MS, and the
+    histogram bucket that holds their p99 (``"0.25..0.5"`` ms)."""
     from ladder.stats import HISTOGRAM_BOUNDS_S
 
     counts = [b - a for a, b in zip(before, after)]
     total = sum(counts)
     index = HISTOGRAM_BOUNDS_S.index(LATE_MS / 1000)
-    return total, (sum(counts[index + 1:]) / total if total else 0.0)
+    bounds_ms = [0.0, *(bound * 1000 for bound in HISTOGRAM_BOUNDS_S), float("inf")]
+    seen = 0
+    bucket = "-"
+    for position, count in enumerate(counts):
+        seen += count
+        if total and seen >= 0.99 * total:
+            bucket = f"{bounds_ms[position]:g}..{bounds_ms[position + 1]:g}"
+            break
+    return total, (sum(counts[index + 1:]) / total if total else 0.0), bucket
 
 
 def run_rate_cart(kind: str, count: int, interval_ms: float, seconds: float, child: ChildDrives | None,
@@ -427,11 +440,11 @@ def run_rate_cart(kind: str, count: int, interval_ms: float, seconds: float, chi
         receive_cpu = thread_cpu(receiver) - receive_cpu if receiver else None
         child_cpu = process_cpu(child.pid) - child_cpu if child is not None else None
         final = host.stats()["Control"]
-        ticks, share = late_share(histogram, final.lateness.histogram)
+        ticks, share, p99_bucket = late_share(histogram, final.lateness.histogram)
         states = " ".join(drive.state.value for drive in cart.drives) if network is not None else "-"
     return RateRun(
         ticks=ticks, window_p50_ms=[w.p50_ms for w in windows], window_p99_ms=[w.p99_ms for w in windows],
-        late_share=share, max_ms=final.lateness.max_ms, loop_percent=100 * loop_cpu / wall,
+        late_share=share, p99_bucket=p99_bucket, max_ms=final.lateness.max_ms, loop_percent=100 * loop_cpu / wall,
         process_percent=100 * own_cpu / wall,
         receive_percent=None if receive_cpu is None else 100 * receive_cpu / wall,
         simulators_percent=None if child_cpu is None else 100 * child_cpu / wall, drive_states=states,
@@ -441,7 +454,7 @@ def run_rate_cart(kind: str, count: int, interval_ms: float, seconds: float, chi
 def bench_rates(seconds: float, cases: Sequence[tuple[int, float]], repeat: int) -> None:
     print(f"2. carts at rate ({seconds:g} s each after a 2 s warm-up), drives in a child process; {load()}")
     print(f"   {'':27} {'loop %':>6} {'rx %':>5} {'cart %':>6} {'sims %':>6} | {'late p50':>8} "
-          f"{'p99 (worst window)':>18} {'>0.5 ms':>8} {'max ms':>7} {'ticks':>6}  drives")
+          f"{'p99 (worst window)':>18} {'p99 all ticks':>13} {'>0.5 ms':>8} {'max ms':>7} {'ticks':>6}  drives")
     for count, interval_ms in cases:
         rate = 1000 / interval_ms
         goal = {(8, 10.0): "loop <= 5 % of one core", (4, 1.0): "loop <= 15 % of one core, p99 <= 0.5 ms"}
@@ -463,7 +476,8 @@ def bench_rates(seconds: float, cases: Sequence[tuple[int, float]], repeat: int)
                 print(f"   {'  ' + label:27} {row.loop_percent:6.1f} {receive:>5} {row.process_percent:6.1f} "
                       f"{sims:>6} | {statistics.median(row.window_p50_ms):8.3f} "
                       f"{statistics.median(row.window_p99_ms):9.3f} ({max(row.window_p99_ms):6.3f}) "
-                      f"{100 * row.late_share:7.2f}% {row.max_ms:7.2f} {row.ticks:>6}  {row.drive_states}")
+                      f"{row.p99_bucket:>13} {100 * row.late_share:7.2f}% {row.max_ms:7.2f} {row.ticks:>6}  "
+                      f"{row.drive_states}")
 
 
 # --- latency and enable (drives in this process, virtual) ---------------------------------------
