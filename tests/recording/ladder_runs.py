@@ -42,10 +42,25 @@ def run_ladder(*arguments: str | Path, summary: Path | None = None, timeout: flo
     return LadderRun(completed.returncode, completed.stdout, completed.stderr, loaded, began, ended)
 
 
+def in_process(text: str) -> str:
+    """A bench config's text with its simulators in the cart's process: the CAN bus is then the
+    config's `virtual` channel itself (its name is the log's), not a hub in another process."""
+    assert text.count('simulators_in = "auto"') == 1
+    return text.replace('simulators_in = "auto"', 'simulators_in = "cart"')
+
+
+def in_process_bench_config(folder: Path) -> Path:
+    """The differential-drive bench config, its simulated nodes in the cart's process."""
+    path = folder / "diff_drive.in_process.bench.toml"
+    path.write_text(in_process((CONFIGS / "diff_drive.bench.toml").read_text()))
+    return path
+
+
 def low_battery_bench_config(folder: Path) -> Path:
     """The differential-drive bench config with a BMS at 15 %: the cart toasts "battery low"
-    0.3 s after the first reading, so a short run has a toast to record."""
-    text = (CONFIGS / "diff_drive.bench.toml").read_text()
+    0.3 s after the first reading, so a short run has a toast to record (simulators in the cart's
+    process, on the virtual bus)."""
+    text = in_process((CONFIGS / "diff_drive.bench.toml").read_text())
     changed = text.replace("bms_state_of_charge = 80.0", "bms_state_of_charge = 15.0").replace(
         "battery_recovered_percent = 30\n", "battery_recovered_percent = 30\nlow_battery_delay_ms = 300\n")
     assert changed.count("15.0") == 1 and "low_battery_delay_ms = 300" in changed

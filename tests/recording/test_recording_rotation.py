@@ -14,7 +14,7 @@ from ladder.recording import Rotation, existing_parts
 from ladder.recording.files import PartFiles
 from ladder.recording.reader import read_recording
 
-from .ladder_runs import mcap_messages, run_ladder
+from .ladder_runs import in_process_bench_config, mcap_messages, run_ladder
 
 
 def test_parts_are_numbered_in_the_order_written_and_the_oldest_removed_past_keep(tmp_path: Path):
@@ -47,7 +47,8 @@ def test_rotation_is_due_at_the_size_or_the_age_given():
 @pytest.mark.timeout(120)
 def test_a_recording_rotated_at_a_tiny_size_is_whole_across_its_parts(tmp_path: Path):
     record = tmp_path / "run.mcap"
-    run = run_ladder("bench", "diff_drive", "--duration", "3", "--no-dashboard", "--record", record,
+    run = run_ladder("bench", "diff_drive", "--config", in_process_bench_config(tmp_path), "--duration", "3",
+                     "--no-dashboard", "--record", record,
                      "--record-max-mb", "0.012", "--record-keep", "1000", summary=tmp_path / "summary.json")
     assert run.returncode == 0, run
     parts = existing_parts(record)
