@@ -20,7 +20,10 @@ system), so the simulators' reactions and the GIL waits of other threads are not
 4. ``enable``: SWITCH ON DISABLED -> OPERATION ENABLED in ticks and ms; baseline: one SDO write.
 
 Run: ``.venv/bin/python benchmarks/bench_canopen.py [--only ticks rates] [--seconds 3]
-[--rate-seconds 10]`` (short runs: the machine is shared; ``uptime`` is printed with each part).
+[--rate-seconds 10] [--transport udp_multicast]`` (short runs: the machine is shared; the load
+average is printed with each part). ``--transport udp_multicast`` (root) runs it all in a network
+namespace of its own, the drives reached over python-can's udp_multicast: a second cross-process
+transport beside the hub, to tell the transport's cost from the driver's.
 """
 
 from __future__ import annotations
@@ -96,15 +99,39 @@ def receive_thread(network: CanOpenNetwork) -> threading.Thread:
 # --- simulated drives in a child process --------------------------------------------------------
 
 
+#: The bus between this process and the child's simulated drives: "auto" is a bench's own choice
+#: (vcan0 where it is up, else the 127.0.0.1 hub); "udp_multicast" runs this benchmark in a
+#: private network namespace (root) where loopback carries multicast (see ``in_namespace``).
+TRANSPORT = "auto"
+MULTICAST_GROUP = "239.74.163.2"
+_IN_NAMESPACE = "LADDER_BENCH_IN_NETWORK_NAMESPACE"
+
+
+def in_namespace(argv: list[str]) -> None:
+    """Run this benchmark again in a network namespace of its own whose loopback carries
+    multicast (python-can's udp_multicast between processes), and exit with its exit code."""
+    if os.environ.get(_IN_NAMESPACE):
+        return
+    if os.geteuid() != 0:
+        raise SystemExit("--transport udp_multicast needs root (a network namespace of its own)")
+    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\""
+    command = ["unshare", "--net", "sh", "-c", setup, "sh", sys.executable, *argv]
+    os.execvpe("unshare", command, {**os.environ, _IN_NAMESPACE: "1"})
+
+
 class ChildDrives:
     """``count`` simulated CiA 402 drives (nodes 1..count) in a child process, as a bench runs them."""
 
     def __init__(self, count: int) -> None:
         cart_config = {"can": {"bus": {"interface": "${sim.interface}", "channel": "${sim.channel}"}}}
+        bus = (
+            {"interface": "udp_multicast", "channel": MULTICAST_GROUP}
+            if TRANSPORT == "udp_multicast"
+            else {"interface": "virtual", "channel": f"bench-{uuid.uuid4().hex[:8]}"}
+        )
         table = {
             "simulators_in": "auto",
-            "simulator": [{"kind": "canopen", "name": "sim", "drives": list(range(1, count + 1)),
-                           "bus": {"interface": "virtual", "channel": f"bench-{uuid.uuid4().hex[:8]}"}}],
+            "simulator": [{"kind": "canopen", "name": "sim", "drives": list(range(1, count + 1)), "bus": bus}],
         }
         settings = read_bench_settings(table, "bench_canopen", cart_config)
         self.peers = BenchPeers(settings, cart_config, "bench_canopen").start()
@@ -599,7 +626,15 @@ def main() -> None:
     parser.add_argument("--rate-seconds", type=float, default=10.0, help="length of each cart run of part 2")
     parser.add_argument("--repeat", type=int, default=1, help="runs of each case of part 2")
     parser.add_argument("--samples", type=int, default=60)
+    parser.add_argument("--transport", choices=("auto", "udp_multicast"), default="auto",
+                        help="the bus to the child's drives: a bench's own choice (vcan0, else the "
+                             "127.0.0.1 hub), or udp_multicast in a private network namespace (root)")
     arguments = parser.parse_args()
+    global TRANSPORT
+    TRANSPORT = arguments.transport
+    if TRANSPORT == "udp_multicast":
+        in_namespace(sys.argv)
+    print(f"transport to the child's drives: {TRANSPORT}")
     if "ticks" in arguments.only:
         bench_tick_cpu(arguments.seconds, arguments.drives)
     if "rates" in arguments.only:

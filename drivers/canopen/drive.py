@@ -326,6 +326,9 @@ class Cia402Drive(CommandedDrive):
         self._online_since = 0.0
         self._rpdo: struct.Struct | None = None
         self._rpdo_frame: PdoFrame | None = None  # the RPDO's message, made once at open()
+        # The TPDOs read() took in last (each decoded once, not every tick until the next comes).
+        self._decoded_tpdo: tuple[bytes, float] | None = None
+        self._decoded_second_tpdo: tuple[bytes, float] | None = None
         self._rpdo_has_mode = False
         self._tpdo: struct.Struct | None = None
         self._tpdo_has_mode = False
@@ -617,24 +620,36 @@ class Cia402Drive(CommandedDrive):
             self._state = DriveState.OFFLINE
             return
         now = time.monotonic()
-        self._take_emergencies()
+        if self._watch.emergencies:
+            self._take_emergencies()
         supervisor = self._supervisor
         if not supervisor.check(now):  # calls _on_supervision on a loss or a recovery
             self._state = DriveState.OFFLINE
             return
-        silence = self._tpdo_silence(now)
-        if silence is not None:
-            supervisor.lose(silence, now)
-            self._state = DriveState.OFFLINE
-            return
         latest = self._latest_tpdo
-        if latest is not None and latest[1] >= self._online_since:
+        second = self._latest_second_tpdo
+        last_sync_at = self.network.last_sync_at
+        # A TPDO that came after the latest SYNC answered it (the usual case): nothing to ask.
+        if (
+            latest is None
+            or latest[1] < last_sync_at
+            or (self._second_tpdo is not None and (second is None or second[1] < last_sync_at))
+        ):
+            silence = self._tpdo_silence(now)
+            if silence is not None:
+                supervisor.lose(silence, now)
+                self._state = DriveState.OFFLINE
+                return
+        if latest is not None and latest is not self._decoded_tpdo and latest[1] >= self._online_since:
+            self._decoded_tpdo = latest  # decoded once, not again each tick until the next comes
             layout = self._tpdo
             values = layout.unpack_from(latest[0]) if len(latest[0]) >= layout.size else None
             if values is None:
                 self._stats["short_tpdo"] += 1
             else:
-                self._statusword = values[0]
+                statusword = values[0]
+                changed = statusword != self._statusword or self._cia402_state is None
+                self._statusword = statusword
                 self._actual_value = values[1]
                 family = self._family
                 if family is OperatingMode.VELOCITY:
@@ -643,20 +658,22 @@ class Cia402Drive(CommandedDrive):
                     self._take_position(values[1])
                 self._mode_display = values[2] if self._tpdo_has_mode else None
                 previous_state = self._cia402_state
-                self._cia402_state = decode_statusword(self._statusword)
+                if changed:
+                    self._cia402_state = decode_statusword(statusword)
                 if (
                     previous_state is Cia402State.OPERATION_ENABLED
                     and self._cia402_state is not previous_state
                     and self._mode is Cia402Mode.CYCLIC_POSITION
                 ):
                     self._position_command = None  # enabled again, the drive starts where it is
-        second = self._latest_second_tpdo
         if (
             second is not None
+            and second is not self._decoded_second_tpdo
             and second[1] >= self._online_since
             and len(second[0]) >= self._second_tpdo.size
         ):
-            (raw,) = self._second_tpdo.unpack(second[0][: self._second_tpdo.size])
+            self._decoded_second_tpdo = second
+            (raw,) = self._second_tpdo.unpack_from(second[0])
             if self._second_object == VELOCITY_ACTUAL:
                 self._actual_rpm = raw / self.settings.velocity_units_per_rpm
             else:
@@ -1044,6 +1061,7 @@ class Cia402Drive(CommandedDrive):
 
     def _go_offline(self, now: float, reason: str) -> None:
         self._online = False
+        self._decoded_tpdo = self._decoded_second_tpdo = None
         self._offline_reason = reason
         self._state = DriveState.OFFLINE
         self._drive_lost(reason)
