@@ -6,9 +6,10 @@ cart's loops on the fake clock of :class:`ladder.testing.SteppedHost` get models
 - :class:`ModelDrive` follows its commands one step per ``write()`` (each ``write()`` stands for
   ``tick_s`` seconds, the control loop's interval) in velocity, position or torque mode, with the
   commands, readings and refusals (:class:`~drivers.base.WrongModeError`) of a real drive in
-  that mode, and keeps the safety rule of :class:`~drivers.base.CommandedDrive`: a drive that is
-  lost forgets every command and comes back DISABLED. A test takes it offline, makes it stop
-  following, or faults it, and reads what the cart commanded.
+  that mode, the scaled API of a ``units`` table (:class:`~drivers.units.ScaledMotion`, the
+  CiA 402 driver's own), and keeps the safety rule of :class:`~drivers.base.CommandedDrive`: a
+  drive that is lost forgets every command and comes back DISABLED. A test takes it offline,
+  makes it stop following, or faults it, and reads what the cart commanded.
 - :class:`ModelBattery` reports whatever the test sets.
 
 A cart opens its devices in one method of its own (``open_devices()`` in the plugin guide's
@@ -17,7 +18,6 @@ examples); the test subclasses the cart and overrides that method to put models 
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from drivers.base import (
@@ -29,9 +29,10 @@ from drivers.base import (
     WantedState,
     WrongModeError,
 )
+from drivers.units import DriveUnits, ScaledMotion, UnitsSettingError, finite_number
 
 
-class ModelDrive(CommandedDrive):
+class ModelDrive(ScaledMotion, CommandedDrive):
     """A drive that follows its commands one ``tick_s`` step per ``write()``; no bus.
 
     Velocity mode: the velocity moves toward the command (rpm) by at most
@@ -40,8 +41,13 @@ class ModelDrive(CommandedDrive):
     by at most ``position_speed_counts_s * tick_s`` per write, and ``target_reached`` holds as on
     a CiA 402 drive: enabled, at the last target handed over, within ``position_window``.
     Torque mode: the torque actual is the command (per mille) while enabled. In position mode
-    ``actual_velocity`` is position units per minute (rpm when a unit is one revolution, as on
-    the simulated CiA 402 drive of the bench).
+    ``actual_velocity`` is motor rpm: position units per minute over ``units.counts_per_revolution``
+    (a unit is one revolution when the table does not say, as on the simulated CiA 402 drive of
+    the bench).
+
+    ``units`` (a :class:`~drivers.units.DriveUnits`, as in a CiA 402 drive's settings; pass
+    ``settings.units`` of the drive it stands for) gives the scaled API: ``set_velocity_mps``,
+    ``actual_position_m``, ``set_target_position_rad``, ... converting exactly as the real driver.
 
     Enabling takes ``enable_writes`` writes (ENABLING before ENABLED), as a real drive takes a
     few ticks. A target is handed over in two writes, as the CiA 402 set-point handshake takes a
@@ -61,9 +67,11 @@ class ModelDrive(CommandedDrive):
         position_speed_counts_s: float = 1000.0,
         position_window: float = 1.0,
         enable_writes: int = 2,
+        units: DriveUnits | None = None,
     ) -> None:
         super().__init__()
         self.name = name
+        self._who = f"model drive {name!r}"
         self._mode = mode if isinstance(mode, OperatingMode) else OperatingMode(mode)
         if tick_s <= 0 or acceleration_rpm_s <= 0 or position_speed_counts_s <= 0:
             raise ValueError(f"model drive {name!r}: tick_s, acceleration_rpm_s and "
@@ -74,6 +82,13 @@ class ModelDrive(CommandedDrive):
         self.position_speed_counts_s = position_speed_counts_s
         self.position_window = position_window
         self.enable_writes = enable_writes
+        units = units if units is not None else DriveUnits()
+        try:
+            units.validate()
+        except UnitsSettingError as error:
+            raise ValueError(f"{self._who}: units.{error.key} {error}") from None
+        self._use_units(units)
+        self._counts_per_revolution = units.counts_per_revolution or 1.0
         #: Set True to make the drive stop following its commands (a stuck axle).
         self.stuck = False
         self.velocity = 0.0  # rpm
@@ -182,7 +197,7 @@ class ModelDrive(CommandedDrive):
         error = self._active_target - self.position
         moved = max(-step, min(step, error))
         self.position += moved
-        self.velocity = moved / self.tick_s * 60.0  # position units taken as revolutions
+        self.velocity = moved / self.tick_s * 60.0 / self._counts_per_revolution
 
     def close(self) -> None:
         self._forget_commands()
@@ -230,7 +245,7 @@ class ModelDrive(CommandedDrive):
     def _require_mode(self, mode: OperatingMode, what: str) -> None:
         if self._mode is not mode:
             raise WrongModeError(
-                f"model drive {self.name!r}: {what} needs mode {mode.value!r}; this drive is set "
+                f"{self._who}: {what} needs mode {mode.value!r}; this drive is set "
                 f"up for {self._mode.value!r}"
             )
 
@@ -242,13 +257,13 @@ class ModelDrive(CommandedDrive):
     def set_target_position(self, counts: int) -> None:
         """Move to ``counts`` (absolute, position units): position mode only; see the class."""
         self._require_mode(OperatingMode.POSITION, "set_target_position()")
-        self._position_command = _whole_number(counts, self, "target position")
+        self._position_command = round(finite_number(counts, self._who, "target position"))
         self._setpoint_new = True
 
     def set_target_torque(self, per_mille: int) -> None:
         """Set the torque command in per mille of rated torque: torque mode only."""
         self._require_mode(OperatingMode.TORQUE, "set_target_torque()")
-        self._torque_command = _whole_number(per_mille, self, "target torque")
+        self._torque_command = round(finite_number(per_mille, self._who, "target torque"))
 
     @property
     def actual_position(self) -> int:
@@ -273,12 +288,6 @@ class ModelDrive(CommandedDrive):
             and self._active_target == self._position_command
             and abs(self.position - self._position_command) <= self.position_window
         )
-
-
-def _whole_number(value: float, drive: ModelDrive, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"model drive {drive.name!r}: {what} must be a finite number, got {value!r}")
-    return round(value)
 
 
 class ModelBattery(Battery):

@@ -144,6 +144,7 @@ from drivers.canopen.settings import (
     Cia402Mode,
     interpolation_time_period,
 )
+from drivers.units import ScaledMotion, UnitsError  # noqa: F401 - UnitsError: the scaled API's error, importable here
 
 logger = logging.getLogger("ladder.drivers.canopen.drive")
 
@@ -195,10 +196,6 @@ _INTEGER_RANGES = {
 }
 
 
-class UnitsError(DriverError, ValueError):
-    """A scaled command or reading whose conversion the drive's ``units`` table does not give."""
-
-
 @dataclass
 class _ModeSwitch:
     """A mode change under way: clear halt, send 0x6060, wait for 0x6061 (see the module doc)."""
@@ -246,7 +243,7 @@ def struct_code(object_dictionary: canopen.ObjectDictionary, index: int, who: st
     return code
 
 
-class Cia402Drive(CommandedDrive):
+class Cia402Drive(ScaledMotion, CommandedDrive):
     """A CiA 402 drive on a :class:`CanOpenNetwork` (implements :class:`Drive`).
 
     Velocity mode by default; position and torque modes (profile and cyclic synchronous) add
@@ -310,13 +307,7 @@ class Cia402Drive(CommandedDrive):
         self._last_error: str | None = None
         self._checked_sync_period: float | None = None
         self._cycle_mismatch = FaultEpisode(logger, self._who, "SYNC period differs from cycle_period_ms")
-        units = settings.units
-        self._radps_per_rpm = units.radians_per_motor_revolution / 60.0
-        self._radians_per_count = (
-            None if units.counts_per_revolution is None
-            else units.radians_per_motor_revolution / units.counts_per_revolution
-        )
-        self._metres_per_radian = units.metres_per_radian
+        self._use_units(settings.units)
         self._node: canopen.RemoteNode | None = None
         self._watch: Any = None
         self._supervisor: NodeSupervisor | None = None
@@ -1223,66 +1214,6 @@ class Cia402Drive(CommandedDrive):
         self._last_error = None
         self._homing = _HomingRun(deadline=time.monotonic() + self.settings.homing_timeout_s)
         self._start_switch(HOMING_MODE, self._homing_switched_in)
-
-    # -- the scaled API: radians, metres, rad/s, m/s of the output -------------------------------------
-
-    def _radians_per_count_needed(self, what: str) -> float:
-        if self._radians_per_count is None:
-            raise UnitsError(f"{self._who}: {what} needs units.counts_per_revolution in the drive's settings")
-        return self._radians_per_count
-
-    def _metres_per_radian_needed(self, what: str) -> float:
-        if self._metres_per_radian is None:
-            raise UnitsError(
-                f"{self._who}: {what} needs units.wheel_radius_m or units.lead_m_per_revolution in the "
-                f"drive's settings (without them the output is a shaft: use the _rad / _radps forms)"
-            )
-        return self._metres_per_radian
-
-    def set_velocity_radps(self, radians_per_second: float) -> None:
-        """Set the velocity command as the output's rad/s (``units``: gear ratio, direction)."""
-        value = self._checked_number(radians_per_second, "velocity command")
-        self.set_velocity(value / self._radps_per_rpm)
-
-    def set_velocity_mps(self, metres_per_second: float) -> None:
-        """Set the velocity command as the output's m/s (``units``: also wheel radius or lead)."""
-        metres = self._metres_per_radian_needed("set_velocity_mps()")
-        value = self._checked_number(metres_per_second, "velocity command")
-        self.set_velocity(value / metres / self._radps_per_rpm)
-
-    @property
-    def actual_velocity_radps(self) -> float:
-        """:attr:`actual_velocity` as the output's rad/s."""
-        return self.actual_velocity * self._radps_per_rpm
-
-    @property
-    def actual_velocity_mps(self) -> float:
-        """:attr:`actual_velocity` as the output's m/s."""
-        return self.actual_velocity * self._radps_per_rpm * self._metres_per_radian_needed("actual_velocity_mps")
-
-    def set_target_position_rad(self, radians: float) -> None:
-        """:meth:`set_target_position` with the output's angle in radians."""
-        per_count = self._radians_per_count_needed("set_target_position_rad()")
-        value = self._checked_number(radians, "target position")
-        self.set_target_position(round(value / per_count))
-
-    def set_target_position_m(self, metres: float) -> None:
-        """:meth:`set_target_position` with the output's travel in metres."""
-        per_radian = self._metres_per_radian_needed("set_target_position_m()")
-        per_count = self._radians_per_count_needed("set_target_position_m()")
-        value = self._checked_number(metres, "target position")
-        self.set_target_position(round(value / per_radian / per_count))
-
-    @property
-    def actual_position_rad(self) -> float:
-        """:attr:`actual_position` as the output's angle in radians."""
-        return self.actual_position * self._radians_per_count_needed("actual_position_rad")
-
-    @property
-    def actual_position_m(self) -> float:
-        """:attr:`actual_position` as the output's travel in metres."""
-        per_radian = self._metres_per_radian_needed("actual_position_m")
-        return self.actual_position * self._radians_per_count_needed("actual_position_m") * per_radian
 
     def _forget_commands(self) -> None:
         super()._forget_commands()

@@ -7,11 +7,11 @@ file passes its tables straight in.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
 from importlib import resources
 from drivers.base import OperatingMode
 from drivers.canbus import CanBusSettings
+from drivers.units import DriveUnits, UnitsSettingError
 
 
 def packaged_eds(name: str) -> str:
@@ -197,49 +197,6 @@ class CanOpenNetworkSettings:
 
 
 @dataclass(frozen=True)
-class DriveUnits:
-    """How a drive's raw units relate to the motion of what it moves (the ``units`` table).
-
-    The driver's scaled API (``set_velocity_mps``, ``actual_position_rad``, ...) converts with
-    these, so a cart deals in metres, radians and seconds and never in counts. Radians are of
-    the output (after the gear); metres need a wheel or a screw. Raw counts and motor rpm stay
-    available beside them.
-    """
-
-    counts_per_revolution: float | None = None  # position units (0x6064, 0x607A) per motor turn
-    gear_ratio: float = 1.0  # motor turns per output turn
-    wheel_radius_m: float | None = None  # a wheel: metres of travel per radian of output
-    lead_m_per_revolution: float | None = None  # a screw or belt: metres per output turn
-    direction: int = 1  # -1: the output's positive direction is the motor's negative one
-
-    def validate(self) -> None:
-        for key in ("counts_per_revolution", "gear_ratio", "wheel_radius_m", "lead_m_per_revolution"):
-            value = getattr(self, key)
-            if value is not None and value <= 0:
-                raise _RangeError(key, f"must be positive, got {value}")
-        if self.wheel_radius_m is not None and self.lead_m_per_revolution is not None:
-            raise _RangeError(
-                "lead_m_per_revolution", "give wheel_radius_m or lead_m_per_revolution, not both"
-            )
-        if self.direction not in (1, -1):
-            raise _RangeError("direction", f"must be 1 or -1, got {self.direction!r}")
-
-    @property
-    def radians_per_motor_revolution(self) -> float:
-        """Output radians per motor turn, signed by ``direction``."""
-        return self.direction * 2.0 * math.pi / self.gear_ratio
-
-    @property
-    def metres_per_radian(self) -> float | None:
-        """Metres of travel per output radian; None when the output is a plain shaft."""
-        if self.wheel_radius_m is not None:
-            return self.wheel_radius_m
-        if self.lead_m_per_revolution is not None:
-            return self.lead_m_per_revolution / (2.0 * math.pi)
-        return None
-
-
-@dataclass(frozen=True)
 class Cia402DriveSettings:
     """A CiA 402 drive on a :class:`CanOpenNetwork`, in profile velocity mode unless told otherwise."""
 
@@ -327,7 +284,7 @@ class Cia402DriveSettings:
                     raise _RangeError(key, f"must be an UNSIGNED32 (0..0xFFFFFFFF), got {value}")
         try:
             self.units.validate()
-        except _RangeError as error:
+        except UnitsSettingError as error:
             raise _RangeError(f"units.{error.key}", str(error)) from None
 
     @property

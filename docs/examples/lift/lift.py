@@ -18,8 +18,8 @@ from carts.common import (
     watch_battery,
 )
 from carts.config import read_cart_config
-from drivers.base import Battery, Drive, DriveState, OperatingMode
-from drivers.canopen import CanOpenNetwork, CanOpenNetworkSettings, Cia402Drive, Cia402DriveSettings
+from drivers.base import Battery, Drive, DriveState
+from drivers.canopen import CanOpenNetwork, CanOpenNetworkSettings, Cia402Drive, Cia402DriveSettings, Cia402Mode
 from drivers.config import ConfigError, Range
 from drivers.modbus import ModbusBattery, ModbusBatterySettings
 from ladder import CartDefinition, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
@@ -38,13 +38,11 @@ class LiftSettings:
     """The shaft and the battery limits: the [lift] table."""
 
     floor_heights_m: tuple[float, ...] = (0.0, 3.0, 6.0)  # floor 0 first, rising
-    counts_per_m: float = 20.0  # hoist position units (0x607A, 0x6064) per metre of car travel
     low_battery_percent: float = 20.0
     battery_recovered_percent: float = 30.0
     low_battery_delay_ms: float = 2000.0
 
     RANGES: ClassVar[dict[str, Range]] = {
-        "counts_per_m": Range(0, minimum_exclusive=True),
         "low_battery_percent": Range(0, 100),
         "battery_recovered_percent": Range(0, 100),
         "low_battery_delay_ms": Range(0, 3_600_000),
@@ -62,7 +60,7 @@ class LiftSettings:
 class LiftConfig:
     """The config file: one table per field."""
 
-    hoist: Cia402DriveSettings  # [hoist]: the drive, with mode_of_operation = "position"
+    hoist: Cia402DriveSettings  # [hoist]: the drive in profile position mode, with its [hoist.units]
     lift: LiftSettings = field(default_factory=LiftSettings)
     can: CanOpenNetworkSettings = field(default_factory=CanOpenNetworkSettings)
     battery: ModbusBatterySettings | None = None  # [battery]: the BMS; absent: no battery data
@@ -85,16 +83,23 @@ class LiftCart(CartDefinition):
     hoist_state = monitor("")
 
     network: CanOpenNetwork | None = None  # None until init() made it, and in stepped tests
-    hoist: Drive | None = None  # in position mode: a Cia402Drive, or a ModelDrive in tests
+    hoist: Drive | None = None  # in profile position mode: a Cia402Drive, or a ModelDrive in tests
     battery: Battery | None = None
 
     @classmethod
     def check_config(cls, config: Mapping[str, Any], source: str) -> LiftConfig:
         """The config read and checked; a ConfigError naming ``source``, table, key and value."""
         settings = read_cart_config(LiftConfig, config, source)
-        if settings.hoist.operating_mode is not OperatingMode.POSITION:
-            raise ConfigError(f"{source}: hoist", "mode_of_operation",
-                              f"must be 'position' for a lift, got {settings.hoist.mode_of_operation!r}")
+        hoist = settings.hoist
+        if hoist.cia402_mode is not Cia402Mode.PROFILE_POSITION:  # the mode that has target_reached
+            raise ConfigError(f"{source}: hoist", "mode_of_operation", "must be 'position' (1, profile "
+                              f"position) for a lift, got {hoist.mode_of_operation!r}")
+        if hoist.units.counts_per_revolution is None:
+            raise ConfigError(f"{source}: hoist.units", "counts_per_revolution",
+                              "is needed: the hoist's position units a motor turn")
+        if hoist.units.metres_per_radian is None:
+            raise ConfigError(f"{source}: hoist.units", "lead_m_per_revolution",
+                              "is needed: the metres of rope the drum winds a turn (or its wheel_radius_m)")
         return settings
 
     def init(self) -> None:
@@ -125,7 +130,7 @@ class LiftCart(CartDefinition):
     @use_ladder_logic(interval_ms=20)
     class Control(LadderLogic["LiftCart"]):
         def __init__(self) -> None:
-            self.sent_target: int | None = None  # the target position last handed to the hoist
+            self.sent_target_m: float | None = None  # the target height last handed to the hoist
             self.sent_floor = -1  # the floor of that target
 
         def operation(self, iteration: int) -> None:
@@ -134,11 +139,11 @@ class LiftCart(CartDefinition):
             lift = cart.settings.lift
             hoist.read()
             if iteration == 0:
-                self.sent_target = None
+                self.sent_target_m = None
                 self.sent_floor = -1
             state = hoist.state
             cart.hoist_state = state.value
-            cart.height_m = hoist.actual_position / lift.counts_per_m
+            cart.height_m = hoist.actual_position_m
             self.trigger_if_changed(lambda: state in LOST_STATES, self.on_lost_changed)
             self.switcher_trigger(cart.reset_faults, hoist.reset_fault)
 
@@ -160,14 +165,14 @@ class LiftCart(CartDefinition):
             if state is not DriveState.ENABLED:
                 # Not following now; a lost drive even forgets its target. Send it again once
                 # the hoist is enabled (after a plain disable that repeats it: harmless).
-                self.sent_target = None
+                self.sent_target_m = None
             elif not reason:
-                target = round(lift.floor_heights_m[wanted_floor] * lift.counts_per_m)
-                if target != self.sent_target:  # on a change only: each call starts a new move
-                    hoist.set_target_position(target)
-                    self.sent_target = target
+                target_m = lift.floor_heights_m[wanted_floor]
+                if target_m != self.sent_target_m:  # on a change only: each call starts a new move
+                    hoist.set_target_position_m(target_m)
+                    self.sent_target_m = target_m
                     self.sent_floor = wanted_floor
-            arrived = self.sent_target is not None and hoist.target_reached
+            arrived = self.sent_target_m is not None and hoist.target_reached
             cart.floor = self.sent_floor if arrived else -1
             self.trigger_if_changed(lambda: cart.floor, self.on_floor_changed)
             hoist.write()

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from drivers.base import WantedState
+from drivers.config import ConfigError
 from drivers.models import ModelBattery, ModelDrive
 from ladder.plugins import load_cart_class
 from ladder.testing import SteppedHost
@@ -15,9 +16,11 @@ from ladder.testing import SteppedHost
 # The cart file loaded the way `ladder bench` loads it, so this runs from any folder.
 LiftCart = load_cart_class(f"{Path(__file__).with_name('lift.py')}:LiftCart")
 
+# The real lift's hoist: 4096 counts a motor turn, 30:1, a drum of 0.3 m a turn (409600 a metre).
+UNITS = {"counts_per_revolution": 4096, "gear_ratio": 30.0, "lead_m_per_revolution": 0.3}
 CONFIG = {
-    "hoist": {"node_id": 1, "mode_of_operation": "position"},
-    "lift": {"floor_heights_m": [0.0, 3.0, 6.0], "counts_per_m": 100.0},
+    "hoist": {"node_id": 1, "mode_of_operation": "position", "units": UNITS},
+    "lift": {"floor_heights_m": [0.0, 3.0, 6.0]},
 }
 
 
@@ -25,8 +28,10 @@ class LiftOnModels(LiftCart):
     """The lift with model devices where init() would open the real ones."""
 
     def open_devices(self) -> None:
-        # 300 position units a second, 3 m/s at 100 a metre; one write() is one 20 ms tick.
-        self.hoist = ModelDrive("hoist", mode="position", position_speed_counts_s=300.0)
+        # The model converts with the hoist's [units] as the real driver does. 1228800 position
+        # units a second is 3 m/s; one write() is one 20 ms tick.
+        self.hoist = ModelDrive("hoist", mode="position", units=self.settings.hoist.units,
+                                position_speed_counts_s=1_228_800.0)
         self.battery = ModelBattery(state_of_charge=80.0)
 
 
@@ -50,6 +55,7 @@ def test_the_lift_goes_to_a_floor_and_says_so(host):
     assert host.cart.floor == -1 and 0.0 < host.cart.height_m < 6.0
     host.advance(2000)
     assert host.cart.floor == 2 and host.cart.height_m == pytest.approx(6.0)
+    assert host.cart.hoist.position_setpoint == 6 * 409600  # the drive got counts
     assert toasts(host)[-2:] == ["at floor 0", "at floor 2"]
 
 
@@ -87,6 +93,19 @@ def test_a_low_battery_sends_the_lift_down_until_it_recovers(host):
     host.cart.battery.state_of_charge = 35.0
     host.advance(3000)
     assert not host.cart.low_battery and host.cart.floor == 2
+
+
+@pytest.mark.parametrize(("hoist", "key", "words"), [
+    ({"mode_of_operation": "cyclic_position", "cycle_period_ms": 20}, "mode_of_operation",
+     "must be 'position' (1, profile position) for a lift, got 'cyclic_position'"),
+    ({"units": {"gear_ratio": 30.0, "lead_m_per_revolution": 0.3}}, "counts_per_revolution", "is needed"),
+    ({"units": {"counts_per_revolution": 4096}}, "lead_m_per_revolution", "is needed"),
+])
+def test_a_hoist_config_the_lift_cannot_run_is_refused_naming_the_key(hoist, key, words):
+    config = {**CONFIG, "hoist": {**CONFIG["hoist"], **hoist}}
+    with pytest.raises(ConfigError, match=key) as error:
+        LiftCart.check_config(config, "lift.toml")
+    assert str(error.value).startswith("lift.toml: hoist") and words in str(error.value)
 
 
 def test_shutdown_leaves_the_hoist_disabled_and_closed(host):
