@@ -39,6 +39,7 @@ from drivers.canopen.network import (
     WrongDeviceError,
     check_vendor_and_product,
     configure_pdo,
+    described_nmt_state,
     pdo_entry,
     read_unsigned32,
     reset_communication,
@@ -49,6 +50,12 @@ from drivers.canopen.settings import CanOpenBatterySettings
 logger = logging.getLogger("ladder.drivers.canopen.battery")
 
 EVENT_DRIVEN = 254
+#: The keys of :meth:`CanOpenBattery.diagnostics` a dashboard shows first, in order.
+BATTERY_SUMMARY = (
+    "state", "offline_reason", "last_loss_reason", "state_of_charge", "voltage", "current", "temperature",
+    "nmt_state", "last_emcy",
+)
+_SHOWN_WHEN_SET = ("offline_reason", "last_loss_reason", "last_emcy")
 
 
 class CanOpenBattery(Battery):
@@ -263,22 +270,40 @@ class CanOpenBattery(Battery):
         return self._temperature
 
     def diagnostics(self) -> dict[str, Any]:
-        """TPDOs received, age of the last measurement, short frames, why it is offline."""
+        """State, measurements, TPDOs received, age of the last measurement, why it is offline.
+
+        Decoded for people as the dashboard shows them: ``nmt_state`` is ``{"value": 5, "text":
+        "OPERATIONAL"}``, ``last_emcy`` the last EMCY code with its CiA 301 meaning; ``summary``
+        names the keys shown first (why it is offline, and the last EMCY, only when there is one).
+        """
         last = self._last_measurement
         supervisor = self._supervisor
+        watch = self._watch
+        emergencies = list(watch.emergencies) if watch is not None else []
         values: dict[str, Any] = {
             "node_id": self.settings.node_id,
+            "state": "online" if self._online else "offline",
             "online": self._online,
             "offline_reason": None if self._online else self._offline_reason,
+            "state_of_charge": self._state_of_charge,
+            "voltage": self._voltage,
+            "current": self._current,
+            "temperature": self._temperature,
             "tpdo_received": self._tpdos,
             "short_tpdo": self._short,
             "measurement_age_s": None if last is None else time.monotonic() - last,
+            "nmt_state": described_nmt_state(watch.nmt_state if watch is not None else None),
+            "last_emcy": emergencies[-1].described() if emergencies else None,
+            "emcy_received": watch.emergencies_received if watch is not None else 0,
         }
         if supervisor is not None:
             supervision = supervisor.diagnostics()
-            for key in ("nmt_state", "heartbeat_age_s", "last_loss_reason", "recovering"):
+            for key in ("heartbeat_age_s", "last_loss_reason", "recovering"):
                 values[key] = supervision[key]
             values["lost"] = supervision["losses"]
             values["recovered"] = supervision["recoveries"]
             values["recovery_failed"] = supervision["recovery_failures"]
-        return values
+        if not self.settings.heartbeat_period_ms and values["nmt_state"]["value"] is not None:
+            values["nmt_state"]["text"] += " (as last heard: this BMS sends no heartbeat)"
+        summary = [key for key in BATTERY_SUMMARY if key not in _SHOWN_WHEN_SET or values.get(key) is not None]
+        return {"summary": summary, **values}

@@ -141,6 +141,106 @@ def decode_statusword(statusword: int) -> Cia402State | None:
     return None
 
 
+#: Statusword flags named in every mode (CiA 402 part 2, 0x6041); bits 0-3, 5 and 6 make the state.
+STATUSWORD_FLAG_NAMES: dict[int, str] = {
+    4: "voltage enabled",
+    7: "warning",
+    8: "manufacturer specific bit 8",
+    9: "remote",
+    11: "internal limit active",
+    14: "manufacturer specific bit 14",
+    15: "manufacturer specific bit 15",
+}
+#: The statusword's operation mode specific bits (10, 12, 13) per 0x6061 value; "" is reserved.
+#: Homing mode's three bits are read together (:class:`HomingStatus`).
+STATUSWORD_MODE_BIT_NAMES: dict[int, dict[int, str]] = {
+    1: {10: "target reached", 12: "set-point acknowledge", 13: "following error"},
+    3: {10: "target reached", 12: "speed zero", 13: "max slippage error"},
+    4: {10: "target reached", 12: "", 13: ""},
+    8: {10: "", 12: "drive follows the command value", 13: "following error"},
+    9: {10: "", 12: "drive follows the command value", 13: ""},
+    10: {10: "", 12: "drive follows the command value", 13: ""},
+}
+#: Controlword bits beside the command, named in every mode (0x6040).
+CONTROLWORD_FLAG_NAMES: dict[int, str] = {
+    8: "halt",
+    10: "reserved bit 10",
+    **{bit: f"manufacturer specific bit {bit}" for bit in range(11, 16)},
+}
+#: The controlword's operation mode specific bits (4, 5, 6, 9) per 0x6060 value; "" is reserved.
+CONTROLWORD_MODE_BIT_NAMES: dict[int, dict[int, str]] = {
+    1: {4: "new set-point", 5: "change set immediately", 6: "relative", 9: "change on set-point"},
+    6: {4: "homing operation start", 5: "", 6: "", 9: ""},
+    **{mode: {4: "", 5: "", 6: "", 9: ""} for mode in (3, 4, 8, 9, 10)},
+}
+_CONTROLWORD_MODE_BITS = (4, 5, 6, 9)
+_STATUSWORD_MODE_BITS = (10, 12, 13)
+_HOMING_MODE = 6  # the 0x6060 / 0x6061 value of homing mode
+
+
+def _mode_bit_name(names: dict[int, dict[int, str]] | None, mode: int | None, bit: int) -> str:
+    known = names.get(mode) if names is not None and mode is not None else None
+    name = known.get(bit) if known is not None else None
+    if name:
+        return name
+    return f"{'reserved' if name == '' else 'operation mode specific'} bit {bit}"
+
+
+def describe_statusword(statusword: int, mode: int | None) -> str:
+    """A statusword for a person: its state and the flags it sets, read for ``mode`` (0x6061).
+
+    ``"operation enabled (voltage enabled, remote, target reached, set-point acknowledge)"``. The
+    mode specific bits are named for the mode (homing's three as its :class:`HomingStatus`); with
+    no mode known (None, or -1 while a change runs) they are "operation mode specific bit N".
+    """
+    state = decode_statusword(statusword)
+    name = state.value if state is not None else f"no CiA 402 state (state bits 0x{statusword & 0x6F:02X})"
+    flags = []
+    for bit in range(4, 16):
+        if bit in (5, 6) or not statusword >> bit & 1:
+            continue  # 5 and 6 belong to the state
+        if bit not in _STATUSWORD_MODE_BITS:
+            flags.append(STATUSWORD_FLAG_NAMES[bit])
+        elif mode != _HOMING_MODE:
+            flags.append(_mode_bit_name(STATUSWORD_MODE_BIT_NAMES, mode, bit))
+    if mode == _HOMING_MODE:
+        status = homing_status(statusword)
+        flags.append(status.value if status is not None else "homing status reserved: bits 12 and 13 both set")
+    return f"{name} ({', '.join(flags)})" if flags else name
+
+
+def controlword_command(controlword: int) -> str:
+    """The command a controlword gives (bits 0-3 and 7, CiA 402 part 2's table)."""
+    if controlword & FAULT_RESET_BIT:
+        return "fault reset"  # taken on the rising edge of bit 7, whatever the other bits say
+    if not controlword & 0x0002:
+        return "disable voltage"
+    if not controlword & 0x0004:
+        return "quick stop"
+    if not controlword & 0x0001:
+        return "shutdown"
+    if not controlword & 0x0008:
+        return "switch on"  # also "disable operation" from OPERATION ENABLED
+    return "enable operation"
+
+
+def describe_controlword(controlword: int, mode: int | None) -> str:
+    """A controlword for a person: its command and the other bits it sets, read for ``mode`` (0x6060).
+
+    ``"enable operation (new set-point, change set immediately)"``.
+    """
+    flags = []
+    for bit in range(4, 16):
+        if bit == 7 or not controlword >> bit & 1:
+            continue
+        if bit in _CONTROLWORD_MODE_BITS:
+            flags.append(_mode_bit_name(CONTROLWORD_MODE_BIT_NAMES, mode, bit))
+        else:
+            flags.append(CONTROLWORD_FLAG_NAMES[bit])
+    command = controlword_command(controlword)
+    return f"{command} ({', '.join(flags)})" if flags else command
+
+
 def next_controlword(
     state: Cia402State | None, wanted: WantedState, reset_fault: bool, previous: int
 ) -> int:

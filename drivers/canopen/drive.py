@@ -106,6 +106,7 @@ from drivers.canopen.cia402 import (
     CHANGE_SET_IMMEDIATELY_BIT,
     HALT_BIT,
     HOMING_START_BIT,
+    MODE_NAMES,
     NEW_SETPOINT_BIT,
     SETPOINT_ACKNOWLEDGE_BIT,
     TARGET_REACHED_BIT,
@@ -113,7 +114,9 @@ from drivers.canopen.cia402 import (
     Controlword,
     HomingStatus,
     decode_statusword,
+    describe_controlword,
     describe_mode,
+    describe_statusword,
     homing_status,
     next_controlword,
     reduce_state,
@@ -130,6 +133,7 @@ from drivers.canopen.network import (
     WrongDeviceError,
     check_vendor_and_product,
     configure_pdo,
+    described_nmt_state,
     pdo_entry,
     read_unsigned32,
     reset_communication,
@@ -187,6 +191,12 @@ HOMING_OBJECTS = {
     "homing_acceleration": HOMING_ACCELERATION,
     "home_offset": HOME_OFFSET,
 }
+#: The keys of :meth:`Cia402Drive.diagnostics` a dashboard shows first, in order (those that say
+#: why the drive is not running only when they are set).
+DIAGNOSTICS_SUMMARY = (
+    "state", "fault", "cia402_state", "statusword", "nmt_state", "offline_reason", "last_loss_reason",
+    "last_error", "mode", "last_emcy",
+)
 #: A SYNC period measured on the bus this far (as a share) from ``cycle_period_ms`` is warned of.
 CYCLE_PERIOD_TOLERANCE = 0.2
 
@@ -224,6 +234,13 @@ _STRUCT_CODES = {
     od_types.UNSIGNED16: "H",
     od_types.UNSIGNED32: "I",
 }
+
+
+def _described_mode(number: int | None) -> dict[str, Any]:
+    """A 0x6060 / 0x6061 value as a described value: ``{"value": 1, "text": "profile position"}``."""
+    if number is None:
+        return {"value": None, "text": describe_mode(None)}
+    return {"value": number, "text": MODE_NAMES.get(number) or describe_mode(number)}
 
 
 def load_object_dictionary(path: str, node_id: int, who: str) -> canopen.ObjectDictionary:
@@ -1334,23 +1351,40 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
         return self._cia402_state
 
     def diagnostics(self) -> dict[str, Any]:
-        """Counters and link health: TPDO/RPDO counts, losses, recoveries, EMCYs, heartbeat age."""
+        """State, link health and counters, decoded for people as the dashboard shows them.
+
+        ``statusword`` and ``controlword`` are ``{"value": raw, "text": ...}`` with the state or
+        command and the bits they set, read for the mode in force (:func:`describe_statusword`,
+        :func:`describe_controlword`); ``nmt_state`` the heartbeat's NMT state by name; ``mode``,
+        ``mode_requested``, ``mode_display`` the 0x6060 / 0x6061 numbers by name; ``fault`` and
+        ``last_emcy`` the EMCY code with its CiA 301 meaning. ``summary`` names the keys shown
+        first: the state, then whatever says why the drive is not running, when there is any.
+        """
         watch = self._watch
         supervisor = self._supervisor
         last = watch.last_heartbeat if watch is not None else None
         latest = self._latest_tpdo
         now = time.monotonic()
         sync_period = self.network.sync_period
-        return {
+        fault = self._fault
+        history = list(self._emergency_history)
+        mode_shown = self._mode_display if self._mode_display is not None else self._mode_number_sent
+        values = {
             "node_id": self.settings.node_id,
             "state": self._state.value,
+            "fault": None if fault is None else {"value": fault.code, "text": fault.text},
             "cia402_state": self._cia402_state.value if self._cia402_state else None,
-            "statusword": self._statusword,
-            "controlword": self._last_controlword,
-            "nmt_state": watch.nmt_state if watch is not None else None,
-            "mode": self._mode.value,
-            "mode_requested": self._mode_number_sent,
-            "mode_display": self._mode_display,
+            "statusword": None if self._statusword is None else {
+                "value": self._statusword, "text": describe_statusword(self._statusword, mode_shown),
+            },
+            "controlword": {
+                "value": self._last_controlword,
+                "text": describe_controlword(self._last_controlword, self._mode_number_sent),
+            },
+            "nmt_state": described_nmt_state(watch.nmt_state if watch is not None else None),
+            "mode": _described_mode(self._mode.number),
+            "mode_requested": _described_mode(self._mode_number_sent),
+            "mode_display": _described_mode(self._mode_display),
             "mode_switching": self._switch is not None,
             "halted": self._halted,
             "homing": (
@@ -1365,7 +1399,8 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
             "offline_reason": self._offline_reason,
             "last_loss_reason": supervisor.last_loss_reason if supervisor is not None else None,
             "recovering": supervisor is not None and supervisor.recovering,
-            "recent_emcy": [f"0x{e.code:04X} {e.text}" for e in self._emergency_history],
+            "last_emcy": history[-1].described() if history else None,
+            "recent_emcy": [emergency.described()["text"] for emergency in history],
             "bus": self.network.diagnostics(),
             "emcy_received": watch.emergencies_received if watch is not None else 0,
             "lost": supervisor.losses if supervisor is not None else 0,
@@ -1373,3 +1408,6 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
             "recovery_failed": supervisor.recovery_failures if supervisor is not None else 0,
             **{key: self._stats[key] for key in ("tpdo_received", "rpdo_sent", "rpdo_send_failed", "short_tpdo")},
         }
+        shown_when_set = ("fault", "offline_reason", "last_loss_reason", "last_error", "last_emcy")
+        summary = [key for key in DIAGNOSTICS_SUMMARY if key not in shown_when_set or values[key] is not None]
+        return {"summary": summary, **values}

@@ -144,6 +144,81 @@ def describe_nmt_state(state: int | None) -> str:
     return f"{NMT_STATE_NAMES.get(state, 'unknown')} (heartbeat 0x{state:02X})"
 
 
+def described_nmt_state(state: int | None) -> dict[str, Any]:
+    """A heartbeat's NMT state as a described value (``{"value": 5, "text": "OPERATIONAL"}``)."""
+    if state is None:
+        return {"value": None, "text": "unknown (no heartbeat yet)"}
+    return {"value": state, "text": NMT_STATE_NAMES.get(state, f"unknown NMT state 0x{state:02X}")}
+
+
+#: The bits of the error register (0x1001, also in every EMCY), CiA 301.
+ERROR_REGISTER_BITS: dict[int, str] = {
+    0: "generic error",
+    1: "current",
+    2: "voltage",
+    3: "temperature",
+    4: "communication error",
+    5: "device profile specific",
+    6: "reserved bit 6",
+    7: "manufacturer specific",
+}
+
+
+def describe_error_register(register: int) -> str:
+    """An error register for a person: ``"generic error, current"``, or ``"no error"``."""
+    names = [name for bit, name in ERROR_REGISTER_BITS.items() if register >> bit & 1]
+    return ", ".join(names) or "no error"
+
+
+#: EMCY error codes of CiA 301 (code, mask, meaning), the most specific first: the first whose
+#: ``code & mask`` matches names an emergency's code.
+EMERGENCY_CODE_MEANINGS: tuple[tuple[int, int, str], ...] = (
+    (0x0000, 0xFF00, "error reset or no error"),
+    (0x1000, 0xFF00, "generic error"),
+    (0x2100, 0xFF00, "current, device input side"),
+    (0x2200, 0xFF00, "current inside the device"),
+    (0x2300, 0xFF00, "current, device output side"),
+    (0x2000, 0xF000, "current"),
+    (0x3100, 0xFF00, "mains voltage"),
+    (0x3200, 0xFF00, "voltage inside the device"),
+    (0x3300, 0xFF00, "output voltage"),
+    (0x3000, 0xF000, "voltage"),
+    (0x4100, 0xFF00, "ambient temperature"),
+    (0x4200, 0xFF00, "device temperature"),
+    (0x4000, 0xF000, "temperature"),
+    (0x5000, 0xFF00, "device hardware"),
+    (0x6100, 0xFF00, "internal software"),
+    (0x6200, 0xFF00, "user software"),
+    (0x6300, 0xFF00, "data set"),
+    (0x6000, 0xF000, "device software"),
+    (0x7000, 0xFF00, "additional modules"),
+    (0x8110, 0xFFFF, "CAN overrun (objects lost)"),
+    (0x8120, 0xFFFF, "CAN in error passive mode"),
+    (0x8130, 0xFFFF, "life guard error or heartbeat error"),
+    (0x8140, 0xFFFF, "recovered from bus off"),
+    (0x8150, 0xFFFF, "CAN-ID collision"),
+    (0x8100, 0xFF00, "communication"),
+    (0x8210, 0xFFFF, "PDO not processed due to length error"),
+    (0x8220, 0xFFFF, "PDO length exceeded"),
+    (0x8230, 0xFFFF, "DAM MPDO not processed, destination object not available"),
+    (0x8240, 0xFFFF, "unexpected SYNC data length"),
+    (0x8250, 0xFFFF, "RPDO timeout"),
+    (0x8200, 0xFF00, "protocol error"),
+    (0x8000, 0xF000, "monitoring"),
+    (0x9000, 0xFF00, "external error"),
+    (0xF000, 0xFF00, "additional functions"),
+    (0xFF00, 0xFF00, "device specific"),
+)
+
+
+def emergency_code_meaning(code: int) -> str:
+    """What CiA 301 calls an EMCY error code: ``"current, device output side"`` for 0x2310."""
+    for value, mask, meaning in EMERGENCY_CODE_MEANINGS:
+        if code & mask == value:
+            return meaning
+    return "not an error code of CiA 301"
+
+
 @dataclass
 class EmergencyMessage:
     """One EMCY frame as received."""
@@ -155,7 +230,8 @@ class EmergencyMessage:
 
     @property
     def text(self) -> str:
-        return canopen.emcy.EmcyError(self.code, self.register, self.data, self.time).get_desc()
+        """The code's meaning in CiA 301 (:func:`emergency_code_meaning`)."""
+        return emergency_code_meaning(self.code)
 
     @property
     def clears(self) -> bool:
@@ -164,6 +240,14 @@ class EmergencyMessage:
 
     def describe(self) -> str:
         return f"EMCY 0x{self.code:04X} {self.text} (error register 0x{self.register:02X})"
+
+    def described(self) -> dict[str, Any]:
+        """As a described value: the code, with its CiA 301 meaning and the error register's bits."""
+        return {
+            "value": self.code,
+            "text": f"0x{self.code:04X} {self.text} (error register 0x{self.register:02X}: "
+                    f"{describe_error_register(self.register)})",
+        }
 
 
 @dataclass

@@ -77,7 +77,7 @@ def test_a_cyclic_position_drive_follows_its_targets_and_faults_when_they_stop(b
                 lags.append(start + step * count - drive.actual_position)
         assert drive.state is DriveState.ENABLED and sim.fault_code is None
         assert all(0 <= lag <= 4 * step for lag in lags), lags  # a tick of feedback, one of interpolation
-        assert drive.diagnostics()["statusword"] & 0x1000  # the drive follows the command
+        assert drive.diagnostics()["statusword"]["value"] & 0x1000  # the drive follows the command
         syncs = 0
         while drive.state is not DriveState.FAULT:  # SYNC goes on, the targets stop
             tick(write=False)

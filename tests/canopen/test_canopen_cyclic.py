@@ -91,7 +91,7 @@ def test_cyclic_position_follows_a_ramp_of_targets_set_every_tick(simulation, ne
     assert all(0 <= lag <= 4 * step for lag in lags), lags
     assert speed == pytest.approx(expected_rpm, rel=0.05)
     assert drive.state is DriveState.ENABLED
-    assert drive.diagnostics()["statusword"] & 0x1000  # bit 12: the drive follows the command
+    assert drive.diagnostics()["statusword"]["value"] & 0x1000  # bit 12: the drive follows the command
     # The targets stop moving: the drive settles on the last one.
     loop.run_until(lambda: drive.actual_position == targets[-1], 10, decide=lambda: drive.set_target_position(targets[-1]))
 

@@ -152,7 +152,7 @@ def test_a_drive_whose_tpdo_stops_is_lost_within_the_window_and_stale_feedback_i
     diagnostics = drive.diagnostics()
     assert re.fullmatch(r"no TPDO for \d+ ms \(the last 3 SYNCs got no answer\)", diagnostics["offline_reason"])
     # It was the TPDO rule: the heartbeat was fresh and said OPERATIONAL.
-    assert diagnostics["nmt_state"] == 0x05 and diagnostics["heartbeat_age_s"] < 0.3
+    assert diagnostics["nmt_state"] == {"value": 0x05, "text": "OPERATIONAL"} and diagnostics["heartbeat_age_s"] < 0.3
     # Until the loss, what was shown came from a TPDO at most `syncs` SYNCs old; then nothing.
     for state, rpm, unanswered_then in samples[:-1]:
         assert state is DriveState.ENABLED and unanswered_then <= syncs, samples

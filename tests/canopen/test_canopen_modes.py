@@ -35,7 +35,7 @@ def test_position_mode_moves_to_the_target_and_reports_target_reached(simulation
     sent: list[int] = []
 
     def record_controlword() -> None:
-        sent.append(drive.diagnostics()["controlword"])
+        sent.append(drive.diagnostics()["controlword"]["value"])
 
     drive.set_target_position(20)
     assert not drive.target_reached
@@ -54,7 +54,7 @@ def test_position_mode_moves_to_the_target_and_reports_target_reached(simulation
     assert len(edges) == 1
     loop.tick()
     drive.read()
-    assert not drive.diagnostics()["controlword"] & NEW_SETPOINT_BIT
+    assert not drive.diagnostics()["controlword"]["value"] & NEW_SETPOINT_BIT
     assert not sim.setpoint_acknowledged
     # Velocity actual stays available on the second TPDO: it moved, and it is at rest now.
     assert drive.actual_velocity == 0.0

@@ -78,7 +78,7 @@ def test_the_summary_shows_the_devices_as_they_were_while_the_loops_ran(ladder):
     devices = result.summary["diagnostics"]
     for wheel in ("left", "right"):
         assert (devices[wheel]["state"], devices[wheel]["cia402_state"]) == ("enabled", "operation enabled"), devices
-        assert devices[wheel]["nmt_state"] == 0x05, devices[wheel]  # CiA 301 heartbeat: operational
+        assert devices[wheel]["nmt_state"] == {"value": 0x05, "text": "OPERATIONAL"}, devices[wheel]  # CiA 301 heartbeat
     assert devices["bms"]["state"] != "offline", devices["bms"]
     # The CAN bus the nodes were reached over: their process's, not a virtual bus of the cart's.
     (bus,) = [name for name in devices if name.startswith("can ")]
