@@ -88,7 +88,15 @@ from typing import Any, ClassVar, Literal
 
 from drivers.base import DriverError
 from drivers.canbus import CanBusSettings
-from drivers.config import VALUES_CHECKED_BY_USER, ConfigError, Range, settings_from_mapping
+from drivers.config import (
+    KEY_TABLE_HEADER,
+    VALUES_CHECKED_BY_USER,
+    ConfigError,
+    Range,
+    settings_from_mapping,
+    setting,
+    settings_key_rows,
+)
 from carts.bench_faults import (
     BenchVocabulary,
     CanOpenControl,
@@ -111,19 +119,9 @@ _PERCENT = Range(0, 100)
 _POSITIVE = Range(0, minimum_exclusive=True)
 
 
-#: Field metadata keys of the settings below: what a key means, and its unit. The plugin guide's
-#: table of ``[bench]`` keys is generated from them (:func:`bench_keys_markdown`).
-DOC = "doc"
-UNIT = "unit"
-
-
-def _key(default: Any = dataclasses.MISSING, *, doc: str, unit: str = "",
-         factory: Any = None, **metadata: Any) -> Any:
-    """A settings field with its meaning and unit kept for the generated documentation."""
-    metadata = {DOC: doc, UNIT: unit, **metadata}
-    if factory is not None:
-        return field(default_factory=factory, metadata=metadata)
-    return field(default=default, metadata=metadata)
+#: A settings field with its meaning and unit, from which the plugin guide's table of ``[bench]``
+#: keys is generated (:func:`bench_keys_markdown`).
+_key = setting
 
 
 @dataclass(frozen=True)
@@ -843,55 +841,6 @@ def start_bench(table: Mapping[str, Any], cart_config: Mapping[str, Any], source
 # --- the documentation of the keys --------------------------------------------------------------
 
 
-def _toml_text(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, Mapping):
-        return "{ " + ", ".join(f"{key} = {_toml_text(item)}" for key, item in value.items()) + " }" if value else "{}"
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_text(item) for item in value) + "]"
-    return repr(value)
-
-
-def _type_text(annotation: Any) -> str:
-    origin = typing.get_origin(annotation)
-    arguments = typing.get_args(annotation)
-    if origin is Literal:
-        return " or ".join(f"`{_toml_text(value)}`" for value in arguments)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_type_text(arm) for arm in arguments if arm is not type(None))
-    if origin is list:
-        return f"array of {_type_text(arguments[0])}s" if arguments else "array"
-    if origin is dict or annotation is dict:
-        return "table"
-    return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(annotation, str(annotation))
-
-
-def _default_text(entry: dataclasses.Field[Any]) -> str:
-    if entry.default_factory is not dataclasses.MISSING:
-        return f"`{_toml_text(entry.default_factory())}`"
-    if entry.default is dataclasses.MISSING:
-        return "required"
-    if entry.default is None:
-        return "absent"
-    return f"`{_toml_text(entry.default)}`"
-
-
-def _key_rows(where: str, settings_type: type) -> list[str]:
-    hints = typing.get_type_hints(settings_type)
-    ranges: Mapping[str, Range] = getattr(settings_type, "RANGES", {})
-    rows = []
-    for entry in dataclasses.fields(settings_type):
-        allowed = ranges[entry.name].describe() if entry.name in ranges else ""
-        rows.append(
-            f"| {where} | `{entry.name}` | {_type_text(hints[entry.name])} | {_default_text(entry)} "
-            f"| {allowed} | {entry.metadata.get(UNIT, '')} | {entry.metadata[DOC]} |"
-        )
-    return rows
-
-
 def _simulated_devices() -> list[str]:
     """How each simulated device behaves, read off the simulators themselves."""
     import inspect
@@ -960,11 +909,11 @@ def bench_keys_markdown() -> str:
     and ``unit`` metadata) and the simulators' own parameters, so the guide cannot drift from
     the code: a test compares the two. ``python -m carts.bench keys`` prints it.
     """
-    lines = ["| table | key | type | default | allowed | unit | meaning |", "|---|---|---|---|---|---|---|"]
-    lines += _key_rows("`[bench]`", _BenchTable)
+    lines = list(KEY_TABLE_HEADER)
+    lines += settings_key_rows("`[bench]`", _BenchTable)
     for kind, settings_type in SIMULATOR_KINDS.items():
-        lines += _key_rows(f"`[[bench.simulator]]` {kind}", settings_type)
-    lines += _key_rows("`[[bench.script]]`", ScriptStep)
+        lines += settings_key_rows(f"`[[bench.simulator]]` {kind}", settings_type)
+    lines += settings_key_rows("`[[bench.script]]`", ScriptStep)
     lines += ["", "What the simulated devices do:", "", *_simulated_devices()]
     return "\n".join(lines) + "\n"
 

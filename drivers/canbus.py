@@ -35,7 +35,7 @@ from typing import Any
 import can
 
 from drivers.base import DriverError
-from drivers.config import settings_from_mapping
+from drivers.config import setting, settings_from_mapping
 
 logger = logging.getLogger("ladder.drivers.canbus")
 
@@ -74,13 +74,13 @@ class CanBusSettings:
     arguments for the interface, e.g. ``{"port": 43113}`` for ``udp_multicast``.
     """
 
-    interface: str = "socketcan"
-    channel: str = "vcan0"
-    bitrate: int | None = None
-    receive_own_messages: bool = False
-    fd: bool | None = None
-    data_bitrate: int | None = None
-    options: Mapping[str, Any] = field(default_factory=dict)
+    interface: str = setting("socketcan", doc="a python-can interface name (`socketcan`, `virtual`, `udp_multicast`, ...)")
+    channel: str = setting("vcan0", doc="the interface's channel; not empty")
+    bitrate: int | None = setting(None, unit="bit/s", doc="positive; absent: the interface's own (SocketCAN takes it from the link, set with `ip link`)")
+    receive_own_messages: bool = setting(False, doc="passed to python-can")
+    fd: bool | None = setting(None, doc="CAN FD; absent: the interface's default")
+    data_bitrate: int | None = setting(None, unit="bit/s", doc="the CAN FD data phase bitrate; positive; absent: the interface's default")
+    options: Mapping[str, Any] = setting(factory=dict, doc='further keyword arguments for the interface, e.g. `{ port = 43113 }` for `udp_multicast`')
 
     def __post_init__(self) -> None:
         # An own copy, so that changing the caller's mapping later changes nothing here.

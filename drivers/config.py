@@ -16,12 +16,13 @@ A field whose values another part checks by its own rules says so in its metadat
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import reprlib
 import types
 import typing
-from collections.abc import Mapping
-from typing import Any, TypeVar
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal, TypeVar
 
 from drivers.base import DriverError
 
@@ -259,3 +260,90 @@ def settings_from_mapping(
         except ValueError as error:
             raise ConfigError(where, getattr(error, "key", None), str(error)) from None
     return settings
+
+
+# --- the documentation of settings ----------------------------------------------------------------
+
+#: Field metadata keys: what a setting means, and its unit. The plugin guide's key tables are
+#: generated from them, the fields' types and defaults and the ``RANGES`` (:func:`settings_key_rows`).
+DOC = "doc"
+UNIT = "unit"
+
+
+def setting(default: Any = dataclasses.MISSING, *, doc: str, unit: str = "",
+            factory: Any = None, **metadata: Any) -> Any:
+    """A settings field with its meaning and unit kept for the generated documentation."""
+    metadata = {DOC: doc, UNIT: unit, **metadata}
+    if factory is not None:
+        return dataclasses.field(default_factory=factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def _toml_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, Mapping):
+        return "{ " + ", ".join(f"{key} = {_toml_text(item)}" for key, item in value.items()) + " }" if value else "{}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_text(item) for item in value) + "]"
+    return repr(value)
+
+
+def _type_text(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    arguments = typing.get_args(annotation)
+    if origin is Literal:
+        return " or ".join(f"`{_toml_text(value)}`" for value in arguments)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_text(arm) for arm in arguments if arm is not type(None))
+    if origin in (list, tuple):
+        if origin is tuple and arguments and arguments[-1] is not Ellipsis:
+            return f"array of {len(arguments)} {_type_text(arguments[0])}s"
+        return f"array of {_type_text(arguments[0])}s" if arguments else "array"
+    if origin in (dict, Mapping) or annotation in (dict, Mapping):
+        return "table"
+    if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
+        return "table"
+    return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(annotation, str(annotation))
+
+
+def _default_text(entry: dataclasses.Field[Any]) -> str:
+    if entry.default_factory is not dataclasses.MISSING:
+        value = entry.default_factory()
+        if dataclasses.is_dataclass(value):
+            return "(rows below)"
+        return f"`{_toml_text(value)}`"
+    if entry.default is dataclasses.MISSING:
+        return "required"
+    if entry.default is None:
+        return "absent"
+    return f"`{_toml_text(entry.default)}`"
+
+
+def settings_key_rows(where: str, settings_type: type) -> list[str]:
+    """One Markdown table row per key of ``settings_type``: ``| where | key | type | default |
+    allowed | unit | meaning |``, from its fields (``DOC`` and ``UNIT`` metadata) and ``RANGES``."""
+    hints = typing.get_type_hints(settings_type)
+    ranges: Mapping[str, Range] = getattr(settings_type, "RANGES", {})
+    rows = []
+    for entry in dataclasses.fields(settings_type):
+        allowed = ranges[entry.name].describe() if entry.name in ranges else ""
+        rows.append(
+            f"| {where} | `{entry.name}` | {_type_text(hints[entry.name])} | {_default_text(entry)} "
+            f"| {allowed} | {entry.metadata.get(UNIT, '')} | {entry.metadata[DOC]} |"
+        )
+    return rows
+
+
+#: The header of a table of :func:`settings_key_rows`.
+KEY_TABLE_HEADER = ("| table | key | type | default | allowed | unit | meaning |", "|---|---|---|---|---|---|---|")
+
+
+def settings_keys_markdown(tables: Sequence[tuple[str, type]]) -> str:
+    """A Markdown table of the keys of each ``(where, settings_type)``, in order."""
+    lines = list(KEY_TABLE_HEADER)
+    for where, settings_type in tables:
+        lines += settings_key_rows(where, settings_type)
+    return "\n".join(lines) + "\n"

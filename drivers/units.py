@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 from drivers.base import DriverError
+from drivers.config import setting
 
 
 class UnitsError(DriverError, ValueError):
@@ -38,11 +39,11 @@ class DriveUnits:
     available beside them.
     """
 
-    counts_per_revolution: float | None = None  # position units (0x6064, 0x607A) per motor turn
-    gear_ratio: float = 1.0  # motor turns per output turn
-    wheel_radius_m: float | None = None  # a wheel: metres of travel per radian of output
-    lead_m_per_revolution: float | None = None  # a screw or belt: metres per output turn
-    direction: int = 1  # -1: the output's positive direction is the motor's negative one
+    counts_per_revolution: float | None = setting(None, doc="position units (0x6064, 0x607A) per motor turn; positive")
+    gear_ratio: float = setting(1.0, doc="motor turns per output turn; positive")
+    wheel_radius_m: float | None = setting(None, unit="m", doc="a wheel: metres of travel per radian of output; positive")
+    lead_m_per_revolution: float | None = setting(None, unit="m", doc="a screw or belt: metres per output turn; positive; not with `wheel_radius_m`")
+    direction: int = setting(1, doc="1, or -1: the output's positive direction is the motor's negative one")
 
     def validate(self) -> None:
         for key in ("counts_per_revolution", "gear_ratio", "wheel_radius_m", "lead_m_per_revolution"):

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import ClassVar
 from importlib import resources
 from drivers.base import OperatingMode
 from drivers.canbus import CanBusSettings
+from drivers.config import Range, setting, settings_keys_markdown
 from drivers.units import DriveUnits, UnitsSettingError
 
 
@@ -184,58 +186,55 @@ def _check_heartbeat(period_ms: int, timeout_ms: int | None, minimum_period: int
 class CanOpenNetworkSettings:
     """One CAN network: the bus to open and what the controller itself produces on it."""
 
-    bus: CanBusSettings = field(default_factory=CanBusSettings)
-    controller_node_id: int = 127  # the heartbeat the drives consume (0x1016) comes from this id
-    controller_heartbeat_ms: int = 100  # 0: the controller sends no heartbeat
+    RANGES: ClassVar[dict[str, Range]] = {
+        "controller_node_id": Range(1, 127), "controller_heartbeat_ms": Range(0, 0xFFFF),
+    }
 
-    def validate(self) -> None:
-        _check_node_id("controller_node_id", self.controller_node_id)
-        if self.controller_heartbeat_ms < 0 or self.controller_heartbeat_ms > 0xFFFF:
-            raise _RangeError(
-                "controller_heartbeat_ms", f"must be 0..65535, got {self.controller_heartbeat_ms}"
-            )
+    bus: CanBusSettings = setting(factory=CanBusSettings, doc="the python-can bus to open (`[can.bus]`, rows below)")
+    controller_node_id: int = setting(127, doc="the node id of this controller: the heartbeat the drives consume (0x1016) comes from it")
+    controller_heartbeat_ms: int = setting(100, unit="ms", doc="the controller's heartbeat period; 0: it sends none")
 
 
 @dataclass(frozen=True)
 class Cia402DriveSettings:
     """A CiA 402 drive on a :class:`CanOpenNetwork`, in profile velocity mode unless told otherwise."""
 
-    node_id: int
-    name: str = ""  # empty: "node <id>"
-    eds_path: str | None = None  # None: the generic EDS shipped with the simulated drive
-    heartbeat_period_ms: int = 100  # written to the drive's 0x1017
-    heartbeat_timeout_ms: int | None = None  # None: 1.5 heartbeat periods
-    # No TPDO for this many SYNCs in a row while OPERATIONAL: the drive is lost.
-    tpdo_timeout_syncs: int = 3
-    vendor_id: int | None = None  # checked against 0x1018:01 before configuring, when given
-    product_code: int | None = None  # checked against 0x1018:02, when given
-    controller_heartbeat_timeout_ms: int = 500  # written to the drive's 0x1016; 0: not watched
-    velocity_units_per_rpm: float = 1.0  # 0x60FF / 0x606C units per motor rpm
-    # 0x6060: 3 or "velocity" (profile velocity), 1 or "position" (profile position), 4 or
-    # "torque" (profile torque), 8 / 9 / 10 or "cyclic_position" / "cyclic_velocity" /
-    # "cyclic_torque" (cyclic synchronous: a target every SYNC; needs cycle_period_ms).
-    mode_of_operation: int | str = 3
-    # The SYNC period: the interval_ms of the loop that calls write() and send_sync(). Written to
-    # the drive's interpolation time period 0x60C2 in a cyclic mode (where it is required);
-    # read() compares it with the SYNC period measured on the bus and warns once if they differ.
-    cycle_period_ms: float | None = None
-    # A runtime mode switch (set_mode, start_homing) is given up when 0x6061 does not show the new
-    # mode within this time (drives may show -1 for a while during a switch).
-    mode_switch_timeout_s: float = 2.0
-    # Homing (mode 6, started by start_homing()): each object is written only when given.
-    homing_method: int | None = None  # 0x6098, e.g. 35/37 current position, 17/18 limit switch, 19-22 home switch
-    homing_speeds: tuple[int, int] | None = None  # 0x6099:01 switch search, :02 zero search (drive velocity units)
-    homing_acceleration: int | None = None  # 0x609A (drive acceleration units)
-    home_offset: int | None = None  # 0x607C (drive position units): the position right after homing
-    homing_timeout_s: float = 30.0  # homing not attained within this time is a homing error
-    units: DriveUnits = field(default_factory=DriveUnits)  # [units]: metres / radians at the API
-    rpdo_number: int = 1  # which RPDO / TPDO (1..4) carry the cyclic data
-    tpdo_number: int = 1
-    boot_timeout_s: float = 2.0
-    sdo_timeout_s: float = 0.3
-    sdo_tries: int = 3  # an SDO request unanswered within sdo_timeout_s is sent again, this often in all
-    close_timeout_s: float = 0.5
-    recovery_retry_s: float = 1.0
+    RANGES: ClassVar[dict[str, Range]] = {
+        "node_id": Range(1, 127), "heartbeat_period_ms": Range(1, 0xFFFF),
+        "tpdo_timeout_syncs": Range(1, MAX_TPDO_TIMEOUT_SYNCS), "controller_heartbeat_timeout_ms": Range(0, 0xFFFF),
+        "cycle_period_ms": Range(0, minimum_exclusive=True), "mode_switch_timeout_s": Range(0, minimum_exclusive=True),
+        "homing_method": Range(-128, 127), "home_offset": Range(-(2**31), 2**31 - 1), "homing_timeout_s": Range(0, minimum_exclusive=True),
+        "rpdo_number": Range(1, 4), "tpdo_number": Range(1, 4), "boot_timeout_s": Range(0, minimum_exclusive=True),
+        "sdo_timeout_s": Range(0, minimum_exclusive=True), "sdo_tries": Range(1, 10),
+        "close_timeout_s": Range(0, minimum_exclusive=True), "recovery_retry_s": Range(0, minimum_exclusive=True),
+    }
+
+    node_id: int = setting(doc="the drive's CANopen node id")
+    name: str = setting("", doc='its name in messages and on the dashboard; empty: "node <id>"')
+    eds_path: str | None = setting(None, doc="the drive maker's EDS; absent: the generic CiA 402 EDS shipped with the simulated drive")
+    heartbeat_period_ms: int = setting(100, unit="ms", doc="written to the drive's 0x1017 (producer heartbeat time)")
+    heartbeat_timeout_ms: int | None = setting(None, unit="ms", doc="no heartbeat for this long: the drive is lost; more than `heartbeat_period_ms`; absent: 1.5 periods")
+    tpdo_timeout_syncs: int = setting(3, doc="no TPDO for this many SYNCs in a row while OPERATIONAL: the drive is lost")
+    vendor_id: int | None = setting(None, doc="an UNSIGNED32, checked against 0x1018:01 before configuring, when given")
+    product_code: int | None = setting(None, doc="an UNSIGNED32, checked against 0x1018:02 before configuring, when given")
+    controller_heartbeat_timeout_ms: int = setting(500, unit="ms", doc="written to the drive's 0x1016: how long it waits for the controller's heartbeat; 0: not watched")
+    velocity_units_per_rpm: float = setting(1.0, doc="0x60FF / 0x606C units per motor rpm; not zero")
+    mode_of_operation: int | str = setting(3, doc='0x6060: 3 or `"velocity"` (profile velocity), 1 or `"position"`, 4 or `"torque"`, 8 / 9 / 10 or `"cyclic_position"` / `"cyclic_velocity"` / `"cyclic_torque"` (a target every SYNC; needs `cycle_period_ms`)')
+    cycle_period_ms: float | None = setting(None, unit="ms", doc="the SYNC period: the `interval_ms` of the loop that calls `write()` and `send_sync()`; written to 0x60C2 in a cyclic mode (required there), compared with the SYNC period measured on the bus")
+    mode_switch_timeout_s: float = setting(2.0, unit="s", doc="a runtime mode switch (`set_mode`, `start_homing`) is given up when 0x6061 does not show the new mode within this time")
+    homing_method: int | None = setting(None, doc="0x6098, e.g. 35 / 37 current position, 17 / 18 limit switch, 19-22 home switch; absent: not written")
+    homing_speeds: tuple[int, int] | None = setting(None, doc="0x6099:01 switch search, :02 zero search (drive velocity units, each 0..0xFFFFFFFF); absent: not written")
+    homing_acceleration: int | None = setting(None, doc="0x609A, an UNSIGNED32 (drive acceleration units); absent: not written")
+    home_offset: int | None = setting(None, doc="0x607C (drive position units): the position right after homing; absent: not written")
+    homing_timeout_s: float = setting(30.0, unit="s", doc="homing not attained within this time is a homing error")
+    units: DriveUnits = setting(factory=DriveUnits, doc="`[units]`: metres / radians at the API (rows below)")
+    rpdo_number: int = setting(1, doc="the RPDO (a predefined COB-ID) that carries the cyclic commands")
+    tpdo_number: int = setting(1, doc="the TPDO (a predefined COB-ID) that carries the cyclic feedback")
+    boot_timeout_s: float = setting(2.0, unit="s", doc="how long `open()` waits for the drive's boot-up")
+    sdo_timeout_s: float = setting(0.3, unit="s", doc="how long an SDO request waits for its answer")
+    sdo_tries: int = setting(3, doc="an SDO request unanswered within `sdo_timeout_s` is sent again, this often in all")
+    close_timeout_s: float = setting(0.5, unit="s", doc="how long `close()` may take to leave the drive disabled")
+    recovery_retry_s: float = setting(1.0, unit="s", doc="a lost drive is set up again at most this often")
 
     def validate(self) -> None:
         _check_node_id("node_id", self.node_id)
@@ -320,31 +319,35 @@ class Cia402DriveSettings:
 class CanOpenBatterySettings:
     """A BMS that sends its measurements on one TPDO (event timer), read by a slow loop."""
 
-    node_id: int
-    name: str = ""
-    eds_path: str | None = None  # None: the EDS of the simulated BMS
-    tpdo_number: int = 1
-    period_ms: int = 200  # the BMS's event timer; written to its TPDO
-    stale_after_ms: int | None = None  # None: three periods without data is offline
-    heartbeat_period_ms: int = 0  # written to its 0x1017; 0: the BMS sends no heartbeat
-    heartbeat_timeout_ms: int | None = None  # None: 1.5 heartbeat periods
-    # Checked before configuring, each only when given (BMS device profiles vary):
-    device_type: int | None = None  # the whole of 0x1000
-    vendor_id: int | None = None  # 0x1018:01
-    product_code: int | None = None  # 0x1018:02
-    # Where each measurement lives (16-bit objects) and its scale to SI units.
-    state_of_charge_index: int = 0x2000
-    voltage_index: int = 0x2001
-    current_index: int = 0x2002
-    temperature_index: int = 0x2003
-    state_of_charge_scale: float = 0.1
-    voltage_scale: float = 0.01
-    current_scale: float = 0.01
-    temperature_scale: float = 0.1
-    boot_timeout_s: float = 2.0
-    sdo_timeout_s: float = 0.3
-    sdo_tries: int = 3  # an SDO request unanswered within sdo_timeout_s is sent again, this often in all
-    recovery_retry_s: float = 1.0
+    RANGES: ClassVar[dict[str, Range]] = {
+        "node_id": Range(1, 127), "tpdo_number": Range(1, 4), "period_ms": Range(0, minimum_exclusive=True),
+        "heartbeat_period_ms": Range(0, 0xFFFF), "boot_timeout_s": Range(0, minimum_exclusive=True), "sdo_timeout_s": Range(0, minimum_exclusive=True),
+        "sdo_tries": Range(1, 10), "recovery_retry_s": Range(0, minimum_exclusive=True),
+    }
+
+    node_id: int = setting(doc="the BMS's CANopen node id")
+    name: str = setting("", doc='its name in messages and on the dashboard; empty: "BMS node <id>"')
+    eds_path: str | None = setting(None, doc="the BMS maker's EDS; absent: the EDS of the simulated BMS")
+    tpdo_number: int = setting(1, doc="the TPDO that carries the measurements")
+    period_ms: int = setting(200, unit="ms", doc="the BMS's event timer, written to its TPDO")
+    stale_after_ms: int | None = setting(None, unit="ms", doc="no measurement for this long: offline; more than `period_ms`; absent: three periods")
+    heartbeat_period_ms: int = setting(0, unit="ms", doc="written to its 0x1017; 0: the BMS sends no heartbeat (only its boot-ups are watched)")
+    heartbeat_timeout_ms: int | None = setting(None, unit="ms", doc="no heartbeat for this long: offline; more than `heartbeat_period_ms`; absent: 1.5 periods")
+    device_type: int | None = setting(None, doc="an UNSIGNED32, checked against the whole of 0x1000 before configuring, when given")
+    vendor_id: int | None = setting(None, doc="an UNSIGNED32, checked against 0x1018:01, when given")
+    product_code: int | None = setting(None, doc="an UNSIGNED32, checked against 0x1018:02, when given")
+    state_of_charge_index: int = setting(0x2000, doc="the 16-bit object holding the state of charge")
+    voltage_index: int = setting(0x2001, doc="the 16-bit object holding the voltage")
+    current_index: int = setting(0x2002, doc="the 16-bit object holding the current")
+    temperature_index: int = setting(0x2003, doc="the 16-bit object holding the temperature")
+    state_of_charge_scale: float = setting(0.1, doc="% per unit of the state of charge object")
+    voltage_scale: float = setting(0.01, doc="V per unit of the voltage object")
+    current_scale: float = setting(0.01, doc="A per unit of the current object")
+    temperature_scale: float = setting(0.1, doc="°C per unit of the temperature object")
+    boot_timeout_s: float = setting(2.0, unit="s", doc="how long `open()` waits for the BMS's boot-up")
+    sdo_timeout_s: float = setting(0.3, unit="s", doc="how long an SDO request waits for its answer")
+    sdo_tries: int = setting(3, doc="an SDO request unanswered within `sdo_timeout_s` is sent again, this often in all")
+    recovery_retry_s: float = setting(1.0, unit="s", doc="a lost BMS is set up again at most this often")
 
     def validate(self) -> None:
         _check_node_id("node_id", self.node_id)
@@ -377,3 +380,14 @@ class CanOpenBatterySettings:
         if not self.heartbeat_period_ms:
             return None
         return (self.heartbeat_timeout_ms or self.heartbeat_period_ms * 1.5) / 1000.0
+
+
+#: The tables of a cart's config these settings read, in the order the plugin guide shows them.
+KEY_TABLES = (
+    ("`[can]`", CanOpenNetworkSettings),
+    ("`[can.bus]`", CanBusSettings),
+    ("drive", Cia402DriveSettings),
+    ("drive `.units`", DriveUnits),
+    ("battery", CanOpenBatterySettings),
+)
+

@@ -175,7 +175,7 @@ def test_a_bms_is_identified_only_by_what_the_config_names(simulation, network, 
 
 def test_identity_and_tpdo_watch_settings_are_checked():
     where = "cart.toml [drives.left]"
-    with pytest.raises(ConfigError, match=r"\[drives.left\]: tpdo_timeout_syncs: must be 1..32 SYNC periods, got 0"):
+    with pytest.raises(ConfigError, match=r"\[drives.left\]: tpdo_timeout_syncs: must be 1 .. 32, got 0"):
         settings_from_mapping(Cia402DriveSettings, {"node_id": 3, "tpdo_timeout_syncs": 0}, where)
     with pytest.raises(ConfigError, match=r"vendor_id: must be an UNSIGNED32 \(0..0xFFFFFFFF\), got -1"):
         settings_from_mapping(Cia402DriveSettings, {"node_id": 3, "vendor_id": -1}, where)

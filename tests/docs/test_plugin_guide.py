@@ -12,8 +12,10 @@ says what it is:
   by ``python -m pytest``);
 - ``<!-- fragment -->``: a piece of something larger, only checked for syntax.
 
-The ``[bench]`` key table between ``<!-- generated: ... -->`` and ``<!-- end generated -->`` must
-be what ``carts.bench.bench_keys_markdown()`` prints, so it cannot drift from the code.
+Each key table between ``<!-- generated: COMMAND -->`` and ``<!-- end generated -->`` must be what
+COMMAND prints (``carts.bench.bench_keys_markdown()`` for ``[bench]``,
+``drivers.settings_keys.driver_keys_markdown()`` for a driver's settings), so it cannot drift from
+the code.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ from __future__ import annotations
 import ast
 import builtins
 import dis
+import dataclasses
 import functools
+import importlib
 import json
 import re
 import shlex
@@ -37,6 +41,7 @@ from typing import Any
 import pytest
 
 from carts.bench import bench_keys_markdown
+from drivers.settings_keys import DRIVER_MODULES, driver_keys_markdown
 from drivers.testing import time_factor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -44,7 +49,7 @@ GUIDE = REPO / "docs" / "plugin-guide.md"
 LANGUAGES = ("python", "toml", "sh")
 _FENCE = re.compile(r"^(\s*)```(\S*)\s*$")
 _MARKER = re.compile(r"^<!--\s*(fragment|file:\s*(\S+))\s*-->$")
-_GENERATED = re.compile(r"<!-- generated: [^>]*-->\n(.*?)<!-- end generated -->", re.S)
+_GENERATED = re.compile(r"<!-- generated: ([^>]*?) -->\n(.*?)<!-- end generated -->", re.S)
 COMMAND_TIMEOUT_S = 150.0
 
 
@@ -256,10 +261,37 @@ def test_the_guides_lift_reaches_its_floors_on_the_bench():
     assert 0 < fields["state_of_charge"] <= 80.0  # the BMS alone at unit 1 was read
 
 
-def test_the_bench_table_is_what_the_code_generates():
+def generated_regions() -> dict[str, str]:
+    """The guide's generated tables by the command that makes each."""
     regions = _GENERATED.findall(GUIDE.read_text(encoding="utf-8"))
-    assert len(regions) == 1, "the guide has no (or several) generated [bench] tables"
-    assert regions[0].strip() == bench_keys_markdown().strip(), (
+    assert len({command for command, _text in regions}) == len(regions), "a generated table appears twice"
+    return dict(regions)
+
+
+def test_the_bench_table_is_what_the_code_generates():
+    regions = generated_regions()
+    assert "python -m carts.bench keys" in regions, "the guide has no generated [bench] table"
+    assert regions["python -m carts.bench keys"].strip() == bench_keys_markdown().strip(), (
         "the [bench] table in docs/plugin-guide.md differs from the code: paste the output of "
         "`python -m carts.bench keys` between its markers"
     )
+
+
+@pytest.mark.parametrize("driver", sorted(DRIVER_MODULES))
+def test_each_drivers_settings_table_is_what_the_code_generates(driver):
+    command = f"python -m drivers.settings_keys {driver}"
+    regions = generated_regions()
+    assert command in regions, f"the guide has no generated table of the {driver} settings (`{command}`)"
+    assert regions[command].strip() == driver_keys_markdown(driver).strip(), (
+        f"the {driver} settings table in docs/plugin-guide.md differs from the code: paste the output of "
+        f"`{command}` between its markers"
+    )
+
+
+def test_every_driver_settings_key_is_in_its_table():
+    for driver in DRIVER_MODULES:
+        table = driver_keys_markdown(driver)
+        module = importlib.import_module(DRIVER_MODULES[driver])
+        for where, settings_type in module.KEY_TABLES:
+            for entry in dataclasses.fields(settings_type):
+                assert f"| {where} | `{entry.name}` |" in table, (driver, where, entry.name)
