@@ -786,8 +786,9 @@ class CanOpenNetwork:
         ``last_received``: when the PDO last came (None: never); ``since``: when waiting for it
         began (the node was started), so the first PDO has ``syncs`` SYNCs to come. Counted in
         SYNCs that were sent, not in time: a host that stops sending SYNC is owed no PDO. A SYNC
-        counts once it is half a SYNC period old (a fair chance to be answered), so the SYNCs of
-        ticks run back to back after a stall are not held against the node.
+        counts once it is half a SYNC period old (a fair chance to be answered), and the silence
+        must also have lasted ``syncs`` SYNC periods, so the SYNCs of ticks run back to back after
+        a stall are not held against the node.
         """
         period = self._sync_period
         if period is None:
@@ -811,6 +812,9 @@ class CanOpenNetwork:
             ago += 1
         oldest = ago + syncs - 1
         if oldest >= kept or times[(latest - oldest) % SYNC_HISTORY] <= reference:
+            return None
+        if now - reference < syncs * period:
+            # SYNCs sent back to back (ticks caught up after a stall) are no SYNC periods of silence.
             return None
         return f"no TPDO for {(now - reference) * 1000:.0f} ms (the last {syncs} SYNCs got no answer)"
 

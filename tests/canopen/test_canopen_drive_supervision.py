@@ -193,3 +193,28 @@ def test_the_first_tpdo_after_a_start_has_the_whole_window(simulation, network, 
         loop.tick()
     drive.read()
     assert drive.state is DriveState.DISABLED and drive.diagnostics()["lost"] == 0
+
+
+@pytest.mark.timeout(30)
+def test_sync_sent_back_to_back_after_a_stall_is_no_period_of_silence(network):
+    """The rule counts SYNC periods: SYNCs a host sends in a burst (its ticks catching up after a
+    stall) are owed answers, but a node that has not answered them yet within a few ms is not
+    silent for ``syncs`` periods. Once that much time has passed too, it is."""
+    period_s, syncs = 0.02, 3
+    next_due = time.monotonic()
+    for _ in range(12):  # a steady bus cycle: the network measures its SYNC period
+        network.send_sync()
+        next_due += period_s
+        time.sleep(max(0.0, next_due - time.monotonic()))  # pacing the cycle, not waiting on anything
+    assert network.sync_period == pytest.approx(period_s, abs=0.01)
+    answered_at = time.monotonic()  # the node answered the 12th SYNC
+    for _ in range(2 * syncs):  # a stall, then the missed ticks run back to back
+        network.send_sync()
+    burst_ended = time.monotonic()
+    # Every SYNC of the burst is half a period old: by the count alone, 6 went unanswered.
+    soon = burst_ended + period_s
+    assert network.pdo_silence(answered_at, 0.0, syncs, soon) is None
+    # After `syncs` periods with no answer (and those SYNCs sent), the node is silent.
+    later = answered_at + syncs * period_s + 0.001
+    reason = network.pdo_silence(answered_at, 0.0, syncs, max(later, soon))
+    assert reason is not None and re.fullmatch(r"no TPDO for \d+ ms \(the last 3 SYNCs got no answer\)", reason)
