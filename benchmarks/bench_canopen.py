@@ -61,6 +61,7 @@ TICK_S = 0.02
 # drive here (the supervision's per-tick cost does not depend on these numbers).
 TPDO_TIMEOUT_SYNCS = 30
 HEARTBEAT_TIMEOUT_MS = 1000
+HEARTBEAT_PERIOD_MS = Cia402DriveSettings(node_id=1).heartbeat_period_ms  # what the driver writes to 0x1017
 RAW_RPDO = struct.Struct("<Hi")  # controlword, target velocity: the drive's default RPDO1
 RAW_TPDO = struct.Struct("<Hi")  # statusword, velocity actual: the drive's default TPDO1
 LATE_MS = 0.5
@@ -191,7 +192,20 @@ class RawFrames:
         self.latest = [(0, 0)] * (count + 1)
 
     def start_nodes(self) -> None:
-        """NMT start all nodes (their default TPDO1 answers SYNC) and wait for the first TPDOs."""
+        """Have each node send its heartbeat as the driver has it do (0x1017 written by an expedited
+        SDO download, so the baseline receives the same heartbeats), NMT start all nodes (their
+        default TPDO1 answers SYNC) and wait for the first TPDOs."""
+        period = HEARTBEAT_PERIOD_MS.to_bytes(2, "little")
+        for node in range(1, self.count + 1):
+            self.bus.send(can.Message(arbitration_id=0x600 + node, data=b"\x2b\x17\x10\x00" + period + b"\x00\x00",
+                                      is_extended_id=False))
+            deadline = time.monotonic() + 5.0
+            while True:
+                message = self.bus.recv(max(0.0, deadline - time.monotonic()))
+                if message is None:
+                    raise SystemExit(f"raw baseline: node {node} did not answer the SDO write of 0x1017")
+                if message.arbitration_id == 0x580 + node and message.data[0] == 0x60:
+                    break
         self.bus.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))
         deadline = time.monotonic() + 10.0
         seen: set[int] = set()
@@ -310,7 +324,8 @@ def microseconds(values: Sequence[float]) -> str:
 def bench_tick_cpu(seconds: float, counts: Sequence[int]) -> None:
     ticks = int(seconds / TICK_S)
     print(f"1. per-tick CPU at 50 Hz ({ticks} ticks each), drives in a child process; {load()}")
-    print("   median µs per tick (rx: the receive thread's mean). raw: the same frames through python-can,")
+    print("   median µs per tick (rx: the receive thread's mean). raw: the same frames through python-can")
+    print(f"   (the nodes' heartbeats every {HEARTBEAT_PERIOD_MS} ms too, as the driver has them send),")
     print("   sent in the loop thread and received + decoded by a python-can Notifier thread (as the driver")
     print("   does); 'raw 1 thread': also received in the loop thread, drained once a tick")
     print(f"   {'drives':>6} {'bus':>7} | {'raw':>5} {'rx':>5} {'total':>6} | {'read':>5} {'write':>5} {'sync':>5} "
