@@ -304,6 +304,8 @@ class CanOpenBattery(Battery):
             values["recovered"] = supervision["recoveries"]
             values["recovery_failed"] = supervision["recovery_failures"]
         if not self.settings.heartbeat_period_ms and values["nmt_state"]["value"] is not None:
-            values["nmt_state"]["text"] += " (as last heard: this BMS sends no heartbeat)"
+            # Its last NMT message is mostly its boot-up, long before it was started: not its state.
+            heard = values["nmt_state"]["text"]
+            values["nmt_state"]["text"] = f"not watched: this BMS sends no heartbeat (last heard: {heard})"
         summary = [key for key in BATTERY_SUMMARY if key not in _SHOWN_WHEN_SET or values.get(key) is not None]
         return {"summary": summary, **values}

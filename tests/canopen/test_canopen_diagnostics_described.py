@@ -290,15 +290,16 @@ def test_a_bms_diagnostics_are_described(simulation, network):
         battery.close()
 
 
-def test_a_bms_without_heartbeat_says_its_nmt_state_is_as_last_heard(simulation, network):
+def test_a_bms_without_heartbeat_says_its_nmt_state_is_not_watched(simulation, network):
     simulation.add(SimulatedBms(9))
     battery = CanOpenBattery(network, CanOpenBatterySettings(node_id=9, period_ms=100))
     battery.open()
     try:
         battery.read()
-        # Its boot-up was heard when it was set up; nothing since says how it stands.
+        # Its boot-up was heard when it was set up; nothing since says how it stands (it was
+        # started and sends its TPDOs: "BOOT-UP" alone would mislead a person).
         assert battery.diagnostics()["nmt_state"] == {
-            "value": 0x00, "text": "BOOT-UP (as last heard: this BMS sends no heartbeat)",
+            "value": 0x00, "text": "not watched: this BMS sends no heartbeat (last heard: BOOT-UP)",
         }
     finally:
         battery.close()
