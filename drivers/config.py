@@ -309,16 +309,34 @@ def _type_text(annotation: Any) -> str:
     return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(annotation, str(annotation))
 
 
+def _given_keys(value: Any) -> dict[str, Any]:
+    """The keys a table must give to make the settings dataclass ``value``: those that are
+    required or differ from their defaults."""
+    given = {}
+    for entry in dataclasses.fields(value):
+        item = getattr(value, entry.name)
+        if entry.default_factory is not dataclasses.MISSING:
+            default = entry.default_factory()
+        else:
+            default = entry.default
+        if default is dataclasses.MISSING or item != default:
+            given[entry.name] = _given_keys(item) if dataclasses.is_dataclass(item) else item
+    return given
+
+
 def _default_text(entry: dataclasses.Field[Any]) -> str:
     if entry.default_factory is not dataclasses.MISSING:
         value = entry.default_factory()
         if dataclasses.is_dataclass(value):
-            return "(rows below)"
+            given = _given_keys(value)
+            return f"(rows below; here `{_toml_text(given)}`)" if given else "(rows below)"
         return f"`{_toml_text(value)}`"
     if entry.default is dataclasses.MISSING:
         return "required"
     if entry.default is None:
         return "absent"
+    if dataclasses.is_dataclass(entry.default):
+        return f"`{_toml_text(_given_keys(entry.default))}`"
     return f"`{_toml_text(entry.default)}`"
 
 
