@@ -14,6 +14,17 @@ from drivers.modbus.registers import (
     RegisterValueError,
 )
 
+#: The tables of a cart's config these settings read, in the order the plugin guide shows them
+#: (the cart chooses the table names: ``[traction]`` and ``[battery]`` in ``modbus_vfd``).
+KEY_TABLES = (
+    ("drive", ModbusDriveSettings),
+    ("battery", ModbusBatterySettings),
+    ("drive / battery `.link`", ModbusLinkSettings),
+    ("drive `.registers`", DriveRegisterMap),
+    ("battery `.registers`", BatteryRegisterMap),
+    ("register", RegisterSpec),
+)
+
 __all__ = [
     "BatteryRegisterMap",
     "DriveRegisterMap",

@@ -10,11 +10,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 from drivers.base import Battery, DriveNotFoundError
-from drivers.config import settings_from_mapping
+from drivers.config import Range, setting, settings_from_mapping
 from drivers.modbus.link import ExchangeWorker, ModbusLink, ModbusLinkSettings
 from drivers.modbus.registers import BatteryRegisterMap, ModbusLinkError, plan_reads
 
@@ -25,14 +25,12 @@ logger = logging.getLogger("ladder.drivers.modbus")
 class ModbusBatterySettings:
     """A Modbus BMS: name, link and register map."""
 
-    name: str = "modbus-bms"
-    link: ModbusLinkSettings = field(default_factory=lambda: ModbusLinkSettings(device_id=2))
-    registers: BatteryRegisterMap = field(default_factory=BatteryRegisterMap)
-    stale_after_s: float = 1.0
+    RANGES: ClassVar[dict[str, Range]] = {"stale_after_s": Range(0, minimum_exclusive=True)}
 
-    def validate(self) -> None:
-        if self.stale_after_s <= 0:
-            raise ValueError(f"stale_after_s: must be positive, got {self.stale_after_s}")
+    name: str = setting("modbus-bms", doc="its name in messages, logs and diagnostics")
+    link: ModbusLinkSettings = setting(factory=lambda: ModbusLinkSettings(device_id=2), doc="how to reach it (`.link`, rows below): with no `link` table unit 2, with one its `device_id` (1 unless given)")
+    registers: BatteryRegisterMap = setting(factory=BatteryRegisterMap, doc="where it keeps its measurements (`.registers`, rows below)")
+    stale_after_s: float = setting(1.0, unit="s", doc="the last measurement older than this: the BMS reads offline (`online` false)")
 
     @classmethod
     def from_mapping(cls, mapping: Any, where: str = "modbus battery") -> ModbusBatterySettings:

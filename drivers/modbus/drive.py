@@ -18,11 +18,11 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 from drivers.base import CommandedDrive, DriveFault, DriveNotFoundError, DriveState, WantedState
-from drivers.config import settings_from_mapping
+from drivers.config import Range, setting, settings_from_mapping
 from drivers.modbus.link import ExchangeWorker, ModbusLink, ModbusLinkSettings
 from drivers.modbus.registers import (
     DriveRegisterMap,
@@ -39,17 +39,15 @@ logger = logging.getLogger("ladder.drivers.modbus")
 class ModbusDriveSettings:
     """A Modbus drive: its name, link and register map."""
 
-    name: str = "modbus-drive"
-    link: ModbusLinkSettings = field(default_factory=ModbusLinkSettings)
-    registers: DriveRegisterMap = field(default_factory=DriveRegisterMap)
-    stale_after_s: float = 0.25
-    close_timeout_s: float = 0.5
+    RANGES: ClassVar[dict[str, Range]] = {
+        "stale_after_s": Range(0, minimum_exclusive=True), "close_timeout_s": Range(0, minimum_exclusive=True),
+    }
 
-    def validate(self) -> None:
-        if self.stale_after_s <= 0:
-            raise ValueError(f"stale_after_s: must be positive, got {self.stale_after_s}")
-        if self.close_timeout_s <= 0:
-            raise ValueError(f"close_timeout_s: must be positive, got {self.close_timeout_s}")
+    name: str = setting("modbus-drive", doc="its name in messages, logs and diagnostics")
+    link: ModbusLinkSettings = setting(factory=ModbusLinkSettings, doc="how to reach it (`.link`, rows below)")
+    registers: DriveRegisterMap = setting(factory=DriveRegisterMap, doc="where it keeps its values (`.registers`, rows below)")
+    stale_after_s: float = setting(0.25, unit="s", doc="feedback older than this (or the link down): the drive reads OFFLINE and is lost, its commands forgotten, DISABLED until `enable()`")
+    close_timeout_s: float = setting(0.5, unit="s", doc="how long `close()` waits for a running exchange to end before it writes control word 0 and setpoint 0 and disconnects")
 
     @classmethod
     def from_mapping(cls, mapping: Any, where: str = "modbus drive") -> ModbusDriveSettings:

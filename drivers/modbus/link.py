@@ -24,13 +24,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusException, ModbusIOException
 from pymodbus.framer import FramerType
 
 from drivers.base import FaultEpisode
+from drivers.config import Range, setting
 from drivers.modbus.registers import (
     EXCEPTION_MEANINGS,
     ExceptionCode,
@@ -87,32 +88,30 @@ class ModbusLinkSettings:
     keep it under the drive's ``stale_after_s``, or one lost answer reads as an outage.
     """
 
-    transport: Literal["tcp", "rtu"] = "tcp"
-    host: str = "127.0.0.1"
-    port: int = 502
-    serial_port: str = ""
-    baudrate: int = 115200
-    device_id: int = 1
-    timeout_s: float = 0.1
-    reconnect_min_s: float = 0.05
-    reconnect_max_s: float = 2.0
+    RANGES: ClassVar[dict[str, Range]] = {
+        "port": Range(1, 0xFFFF), "baudrate": Range(0, minimum_exclusive=True), "device_id": Range(0, 247),
+        "timeout_s": Range(0, minimum_exclusive=True), "reconnect_min_s": Range(0, minimum_exclusive=True),
+        "reconnect_max_s": Range(0, minimum_exclusive=True),
+    }
+
+    transport: Literal["tcp", "rtu"] = setting("tcp", doc="`tcp`: Modbus TCP to `host`:`port`; `rtu`: Modbus RTU on `serial_port` at `baudrate`")
+    host: str = setting("127.0.0.1", doc="the TCP server's (or gateway's) address; `tcp` only")
+    port: int = setting(502, doc="the TCP port; `tcp` only")
+    serial_port: str = setting("", doc="the serial device, e.g. `/dev/ttyUSB0`; required with `rtu`")
+    baudrate: int = setting(115200, unit="bit/s", doc="the RTU line speed (8 data bits, no parity, 1 stop bit); `rtu` only")
+    device_id: int = setting(1, doc="the unit id the requests are addressed to; 0 (the broadcast address) over TCP only")
+    timeout_s: float = setting(0.1, unit="s", doc="how long a connect or a request waits for its answer; no retries (the next exchange is the retry); keep it under the device's `stale_after_s`")
+    reconnect_min_s: float = setting(0.05, unit="s", doc="after a failed connect the next try waits this long, doubling after each failure up to `reconnect_max_s`; at most `reconnect_max_s`")
+    reconnect_max_s: float = setting(2.0, unit="s", doc="the longest wait between connect tries")
 
     def validate(self) -> None:
         if self.transport == "rtu" and not self.serial_port:
             raise ValueError("serial_port: required when transport is 'rtu'")
-        if self.baudrate <= 0:
-            raise ValueError(f"baudrate: must be positive, got {self.baudrate}")
-        if not 0 < self.port <= 0xFFFF:
-            raise ValueError(f"port: {self.port} outside 1..65535")
-        if not 0 <= self.device_id <= 247:
-            raise ValueError(f"device_id: {self.device_id} outside 0..247")
         if self.transport == "rtu" and self.device_id == 0:
             raise ValueError("device_id: 0 is the serial line's broadcast address, which no station answers")
-        if self.timeout_s <= 0:
-            raise ValueError(f"timeout_s: must be positive, got {self.timeout_s}")
-        if not 0 < self.reconnect_min_s <= self.reconnect_max_s:
+        if self.reconnect_min_s > self.reconnect_max_s:
             raise ValueError(
-                f"reconnect_min_s: must be positive and <= reconnect_max_s, got "
+                f"reconnect_min_s: must be at most reconnect_max_s, got "
                 f"{self.reconnect_min_s} and {self.reconnect_max_s}"
             )
 

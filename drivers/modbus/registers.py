@@ -10,11 +10,11 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal, TypeVar
 
 from drivers.base import DriverError
-from drivers.config import ConfigError, settings_from_mapping
+from drivers.config import ConfigError, Range, setting, settings_from_mapping
 
 
 class ExceptionCode(enum.IntEnum):
@@ -99,14 +99,14 @@ class RegisterSpec:
     ``word_order`` says which 16-bit word of a 32-bit value comes first ("big": high word first).
     """
 
-    address: int
-    table: Table = "holding"
-    width: Literal[16, 32] = 16
-    signed: bool = False
-    word_order: Literal["big", "little"] = "big"
-    scale: float = 1.0
-    offset: float = 0.0
-    writable: bool = False
+    address: int = setting(doc="its protocol address, from 0 (as sent in the request: holding register 40001 is 0); 0 .. 65535, 0 .. 65534 for 32 bits")
+    table: Table = setting("holding", doc="`holding` (read with function 3, written with 6 or 16) or `input` (read with function 4, never written)")
+    width: Literal[16, 32] = setting(16, unit="bit", doc="16: one register; 32: two registers in a row")
+    signed: bool = setting(False, doc="a two's complement value")
+    word_order: Literal["big", "little"] = setting("big", doc="of a 32-bit value: `big` high word first, `little` low word first")
+    scale: float = setting(1.0, doc="units (rpm, %, V, A, °C, as its name says) per raw count: value = raw × `scale` + `offset`; not 0")
+    offset: float = setting(0.0, doc="added to the scaled raw count")
+    writable: bool = setting(False, doc="the host writes it (`control` and `setpoint` must be; an `input` register cannot be)")
 
     def validate(self) -> None:
         if self.table not in ("holding", "input"):
@@ -228,34 +228,31 @@ class DriveRegisterMap:
     decimal, or hexadecimal with ``0x``) to a text a person can read.
     """
 
-    control: RegisterSpec = RegisterSpec(address=0, writable=True)
-    setpoint: RegisterSpec = RegisterSpec(address=1, signed=True, writable=True)
-    actual: RegisterSpec = RegisterSpec(address=10, width=32, signed=True, scale=0.01)
-    status: RegisterSpec = RegisterSpec(address=12)
-    fault_code: RegisterSpec = RegisterSpec(address=13)
-    control_enable_bit: int = 0
-    control_quick_stop_bit: int = 2
-    control_fault_reset_bit: int = 7
-    status_enabled_bit: int = 0
-    status_quick_stop_bit: int = 2
-    status_fault_bit: int = 3
-    fault_texts: dict[str, str] = field(default_factory=dict)
+    RANGES: ClassVar[dict[str, Range]] = {
+        name: Range(0, 15) for name in (
+            "control_enable_bit", "control_quick_stop_bit", "control_fault_reset_bit",
+            "status_enabled_bit", "status_quick_stop_bit", "status_fault_bit",
+        )
+    }
+
+    control: RegisterSpec = setting(RegisterSpec(address=0, writable=True), doc="the control word (its bits below), written every exchange; a writable holding register")
+    setpoint: RegisterSpec = setting(RegisterSpec(address=1, signed=True, writable=True), doc="the velocity setpoint, scaled to rpm, written every exchange; a writable holding register; right after `control`, both go in one write (function 16)")
+    actual: RegisterSpec = setting(RegisterSpec(address=10, width=32, signed=True, scale=0.01), doc="the actual speed, scaled to rpm")
+    status: RegisterSpec = setting(RegisterSpec(address=12), doc="the status word (its bits below)")
+    fault_code: RegisterSpec = setting(RegisterSpec(address=13), doc="the fault code, shown with its `fault_texts` text while the status word's fault bit is set")
+    control_enable_bit: int = setting(0, doc="set in the control word while the drive is wanted enabled, and in a quick stop")
+    control_quick_stop_bit: int = setting(2, doc="set in the control word (with the enable bit) for a quick stop")
+    control_fault_reset_bit: int = setting(7, doc="a fault reset writes a control word with only this bit set; the next word clears it (an edge)")
+    status_enabled_bit: int = setting(0, doc="set in the status word: the drive is enabled (ENABLED; clear while the host wants it enabled: ENABLING)")
+    status_quick_stop_bit: int = setting(2, doc="set in the status word: the drive is in quick stop (QUICK_STOP, before the enabled bit)")
+    status_fault_bit: int = setting(3, doc="set in the status word: the drive has a fault (FAULT, before every other bit), its code in `fault_code`")
+    fault_texts: dict[str, str] = setting(factory=dict, doc='fault code to the text a person reads, e.g. `{ "0x2310" = "overcurrent" }`; the codes are strings (TOML keys are), decimal or hexadecimal with `0x`')
 
     def validate(self) -> None:
         for name in ("control", "setpoint"):
             spec: RegisterSpec = getattr(self, name)
             if spec.table != "holding" or not spec.writable:
                 raise ValueError(f"{name}: must be a writable holding register")
-        for name in (
-            "control_enable_bit",
-            "control_quick_stop_bit",
-            "control_fault_reset_bit",
-            "status_enabled_bit",
-            "status_quick_stop_bit",
-            "status_fault_bit",
-        ):
-            if not 0 <= getattr(self, name) <= 15:
-                raise ValueError(f"{name}: bit {getattr(self, name)} outside 0..15")
         self.fault_text_by_code()
         check_no_overlap(self.named_registers())
 
@@ -286,10 +283,10 @@ class DriveRegisterMap:
 class BatteryRegisterMap:
     """Where a BMS keeps state of charge (%), voltage (V), current (A, + = discharging), temperature (°C)."""
 
-    state_of_charge: RegisterSpec = RegisterSpec(address=0, table="input", scale=0.1)
-    voltage: RegisterSpec = RegisterSpec(address=1, table="input", scale=0.01)
-    current: RegisterSpec = RegisterSpec(address=2, table="input", signed=True, scale=0.01)
-    temperature: RegisterSpec = RegisterSpec(address=3, table="input", signed=True, scale=0.1)
+    state_of_charge: RegisterSpec = setting(RegisterSpec(address=0, table="input", scale=0.1), doc="the state of charge, scaled to %")
+    voltage: RegisterSpec = setting(RegisterSpec(address=1, table="input", scale=0.01), doc="the pack voltage, scaled to V")
+    current: RegisterSpec = setting(RegisterSpec(address=2, table="input", signed=True, scale=0.01), doc="the pack current, scaled to A, positive while discharging")
+    temperature: RegisterSpec = setting(RegisterSpec(address=3, table="input", signed=True, scale=0.1), doc="the pack temperature, scaled to °C")
 
     def validate(self) -> None:
         check_no_overlap(self.named_registers())

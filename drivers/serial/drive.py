@@ -65,7 +65,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import serial
 
@@ -78,7 +78,7 @@ from drivers.base import (
     FaultEpisode,
     WantedState,
 )
-from drivers.config import settings_from_mapping
+from drivers.config import Range, setting, settings_from_mapping
 from drivers.serial.protocol import (
     AXIS_CLOSED_LOOP,
     AXIS_IDLE,
@@ -134,32 +134,31 @@ class FirmwareNotSupportedError(DriveNotFoundError):
 class SerialDriveSettings:
     """A serial drive: its port, axis and timing."""
 
-    port: str
-    name: str = "serial-drive"
-    motor: int = 0
-    baudrate: int = 115200
-    checksum: bool = True
-    timeout_s: float = 0.05
-    stale_after_s: float = 0.25
-    reconnect_min_s: float = 0.05
-    reconnect_max_s: float = 2.0
-    status_every: int = 5  # read state and error every N exchanges
+    RANGES: ClassVar[dict[str, Range]] = {
+        "baudrate": Range(0, minimum_exclusive=True), "timeout_s": Range(0, minimum_exclusive=True),
+        "stale_after_s": Range(0, minimum_exclusive=True), "reconnect_min_s": Range(0, minimum_exclusive=True),
+        "reconnect_max_s": Range(0, minimum_exclusive=True), "status_every": Range(1),
+    }
+
+    port: str = setting(doc="the serial device: `/dev/ttyACM0` (USB) or a UART")
+    name: str = setting("serial-drive", doc="its name in messages, logs and diagnostics")
+    motor: int = setting(0, doc="the controller's axis: 0 or 1 (`axis0` / `axis1`)")
+    baudrate: int = setting(115200, unit="bit/s", doc="the port's baud rate (a UART's line speed; a USB port ignores it)")
+    checksum: bool = setting(True, doc="each request ends in a `*<n>` checksum: the firmware ignores one garbled on the line, and its replies carry one too (a wrong checksum in a reply is refused either way)")
+    timeout_s: float = setting(0.05, unit="s", doc="how long a reply may take; none in time is a link error (the port is closed and reopened); writes get at least 0.25 s")
+    stale_after_s: float = setting(0.25, unit="s", doc="feedback older than this (or the port lost): the drive reads OFFLINE and is lost, its commands forgotten, DISABLED until `enable()`")
+    reconnect_min_s: float = setting(0.05, unit="s", doc="after a port that would not open, or a firmware refused, the next try waits this long, doubling after each failure up to `reconnect_max_s`; at most `reconnect_max_s`")
+    reconnect_max_s: float = setting(2.0, unit="s", doc="the longest wait between reopen tries")
+    status_every: int = setting(5, doc="the axis state and error are read every this many exchanges, and whenever the state is written or a reset is sent")
 
     def validate(self) -> None:
         if self.motor not in (0, 1):
             raise ValueError(f"motor: must be 0 or 1, got {self.motor}")
-        if self.baudrate <= 0:
-            raise ValueError(f"baudrate: must be positive, got {self.baudrate}")
-        for name in ("timeout_s", "stale_after_s"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
-        if not 0 < self.reconnect_min_s <= self.reconnect_max_s:
+        if self.reconnect_min_s > self.reconnect_max_s:
             raise ValueError(
-                f"reconnect_min_s: must be positive and <= reconnect_max_s, got "
+                f"reconnect_min_s: must be at most reconnect_max_s, got "
                 f"{self.reconnect_min_s} and {self.reconnect_max_s}"
             )
-        if self.status_every < 1:
-            raise ValueError(f"status_every: must be >= 1, got {self.status_every}")
 
     @classmethod
     def from_mapping(cls, mapping: Any, where: str = "serial drive") -> SerialDriveSettings:
@@ -765,3 +764,8 @@ class SerialDrive(CommandedDrive):
             "max_exchange_ms": round(max_exchange_s * 1000, 3),
             "commands_pending": commands_pending,
         }
+
+
+#: The tables of a cart's config these settings read, in the order the plugin guide shows them
+#: (the cart chooses the table name: ``[traction]`` in ``serial_drive``).
+KEY_TABLES = (("drive", SerialDriveSettings),)
