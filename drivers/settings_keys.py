@@ -17,6 +17,8 @@ from drivers.config import settings_keys_markdown
 #: that hold them.
 DRIVER_MODULES = {
     "canopen": "drivers.canopen.settings",
+    "modbus": "drivers.modbus",
+    "serial": "drivers.serial.drive",
 }
 
 

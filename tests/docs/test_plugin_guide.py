@@ -34,6 +34,7 @@ import sys
 import tempfile
 import tomllib
 import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -295,3 +296,17 @@ def test_every_driver_settings_key_is_in_its_table():
         for where, settings_type in module.KEY_TABLES:
             for entry in dataclasses.fields(settings_type):
                 assert f"| {where} | `{entry.name}` |" in table, (driver, where, entry.name)
+
+
+def test_every_settings_table_a_driver_reads_has_its_rows():
+    """A settings class nested in a listed one (a link, a register map, a register) is listed too,
+    so that no table a config can hold goes without its keys in the guide."""
+    for driver in DRIVER_MODULES:
+        module = importlib.import_module(DRIVER_MODULES[driver])
+        listed = {settings_type for _where, settings_type in module.KEY_TABLES}
+        for settings_type in listed:
+            hints = typing.get_type_hints(settings_type)
+            for entry in dataclasses.fields(settings_type):
+                nested = hints[entry.name]
+                if isinstance(nested, type) and dataclasses.is_dataclass(nested):
+                    assert nested in listed, f"{driver}: {settings_type.__name__}.{entry.name} ({nested.__name__}) has no rows"
