@@ -9,7 +9,9 @@ system), so the simulators' reactions and the GIL waits of other threads are not
    drives at 50 Hz, and of the network's receive thread (TPDO dispatch) per tick. Baseline: the
    same frames raw through python-can on the same bus (N RPDOs and one SYNC sent, N TPDOs
    received and decoded, all in the loop thread), from the same simulated drives. Also the loop
-   thread with the drives in this process on ``virtual`` (their reactions then share it).
+   thread with the drives in this process on ``virtual`` (their reactions then share it). Raw and
+   driver runs alternate for ``--rounds`` rounds; the medians over the rounds are printed, and the
+   loop ratio of each round (the machine's noise, seen).
 2. ``rates``: a CartHost cart whose Control loop reads, commands and writes N drives and sends
    SYNC: 8 drives at 100 Hz and 4 drives at 1 kHz. Control lateness (p50 and p99 of the runtime's
    window of 2048 ticks, sampled; the bucket of the run's histogram holding its p99; ticks later
@@ -317,41 +319,48 @@ def driver_ticks(network: CanOpenNetwork, drives: list[Cia402Drive], ticks: int,
     return result
 
 
-def microseconds(values: Sequence[float]) -> str:
-    return f"{statistics.median(values) * 1e6:6.1f}"
-
-
-def bench_tick_cpu(seconds: float, counts: Sequence[int]) -> None:
+def bench_tick_cpu(seconds: float, counts: Sequence[int], rounds: int) -> None:
     ticks = int(seconds / TICK_S)
-    print(f"1. per-tick CPU at 50 Hz ({ticks} ticks each), drives in a child process; {load()}")
-    print("   median µs per tick (rx: the receive thread's mean). raw: the same frames through python-can")
-    print(f"   (the nodes' heartbeats every {HEARTBEAT_PERIOD_MS} ms too, as the driver has them send),")
-    print("   sent in the loop thread and received + decoded by a python-can Notifier thread (as the driver")
-    print("   does); 'raw 1 thread': also received in the loop thread, drained once a tick")
+    print(f"1. per-tick CPU at 50 Hz ({ticks} ticks a run, {rounds} rounds of raw then driver each), drives in a "
+          f"child process; {load()}")
+    print("   median over the rounds of each run's median µs per tick (rx: the receive thread's mean). raw: the")
+    print(f"   same frames through python-can (the nodes' heartbeats every {HEARTBEAT_PERIOD_MS} ms too, as the "
+          "driver has them")
+    print("   send), sent in the loop thread and received + decoded by a python-can Notifier thread (as the")
+    print("   driver does); 'raw 1 thread': also received in the loop thread, drained once a tick")
     print(f"   {'drives':>6} {'bus':>7} | {'raw':>5} {'rx':>5} {'total':>6} | {'read':>5} {'write':>5} {'sync':>5} "
-          f"{'loop':>5} {'rx':>5} {'total':>6} | {'loop':>5} {'total':>5} | {'raw 1 thread':>12} | "
-          f"{'in-process virtual':>18}")
-    print(f"   {'':>6} {'':>7} | {'raw frames':^18} | {'driver':^39} | {'driver/raw':^11} | {'':>12} | {'loop':>18}")
+          f"{'loop':>5} {'rx':>5} {'total':>6} | {'loop':>5} {'total':>5} {'loop, per round':>15} | "
+          f"{'raw 1 thread':>12} | {'in-process virtual':>18}")
+    print(f"   {'':>6} {'':>7} | {'raw frames':^18} | {'driver':^39} | {'driver/raw':^27} | {'':>12} | {'loop':>18}")
+    median = statistics.median
     for count in counts:
         child = ChildDrives(count)
+        rows: list[dict[str, float]] = []
         try:
-            one_thread, raw_loop, raw_receive = raw_ticks(child.bus, count, ticks, TICK_S)
-            network, drives = open_drives(child.bus, count)
-            try:
-                driven = driver_ticks(network, drives, ticks, TICK_S)
-            finally:
-                close_drives(network, drives)
+            for _ in range(rounds):  # interleaved: a burst of load on the machine hits both alike
+                one_thread, raw_loop, raw_receive = raw_ticks(child.bus, count, ticks, TICK_S)
+                network, drives = open_drives(child.bus, count)
+                try:
+                    driven = driver_ticks(network, drives, ticks, TICK_S)
+                finally:
+                    close_drives(network, drives)
+                rows.append({
+                    "one_thread": median(one_thread), "raw": median(raw_loop), "raw_rx": raw_receive,
+                    "read": median(driven.read), "write": median(driven.write), "sync": median(driven.sync),
+                    "loop": median(driven.loop), "rx": driven.receive_per_tick,
+                })
         finally:
             child.stop()
-        virtual = in_process_virtual_ticks(count, ticks)
-        raw_total = statistics.median(raw_loop) + raw_receive
-        loop = statistics.median(driven.loop)
-        total = loop + driven.receive_per_tick
-        print(f"   {count:>6} {child.bus.interface:>7} | {microseconds(raw_loop)[1:]} {raw_receive * 1e6:5.1f} "
-              f"{raw_total * 1e6:6.1f} | {microseconds(driven.read)[1:]} {microseconds(driven.write)[1:]} "
-              f"{microseconds(driven.sync)[1:]} {microseconds(driven.loop)[1:]} {driven.receive_per_tick * 1e6:5.1f} "
-              f"{total * 1e6:6.1f} | {loop / statistics.median(raw_loop):5.2f} {total / raw_total:5.2f} | "
-              f"{microseconds(one_thread):>12} | {microseconds(virtual):>18}")
+        virtual = median(in_process_virtual_ticks(count, ticks))
+        value = {key: median(row[key] for row in rows) for key in rows[0]}
+        raw_total = value["raw"] + value["raw_rx"]
+        total = value["loop"] + value["rx"]
+        per_round = [row["loop"] / row["raw"] for row in rows]
+        us = lambda key: f"{value[key] * 1e6:5.1f}"  # noqa: E731
+        print(f"   {count:>6} {child.bus.interface:>7} | {us('raw')} {us('raw_rx')} {raw_total * 1e6:6.1f} | "
+              f"{us('read')} {us('write')} {us('sync')} {us('loop')} {us('rx')} {total * 1e6:6.1f} | "
+              f"{value['loop'] / value['raw']:5.2f} {total / raw_total:5.2f} "
+              f"{min(per_round):6.2f}..{max(per_round):<6.2f} | {value['one_thread'] * 1e6:12.1f} | {virtual * 1e6:18.1f}")
     print("   goal: driver/raw <= 1.5")
 
 
@@ -638,6 +647,7 @@ def main() -> None:
     parser.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), help="the parts to run")
     parser.add_argument("--seconds", type=float, default=3.0, help="length of each per-tick CPU run")
     parser.add_argument("--drives", type=int, nargs="+", default=[1, 2, 4, 8], help="drive counts of part 1")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved raw/driver runs of each count in part 1")
     parser.add_argument("--rate-seconds", type=float, default=10.0, help="length of each cart run of part 2")
     parser.add_argument("--repeat", type=int, default=1, help="runs of each case of part 2")
     parser.add_argument("--samples", type=int, default=60)
@@ -651,7 +661,7 @@ def main() -> None:
         in_namespace(sys.argv)
     print(f"transport to the child's drives: {TRANSPORT}")
     if "ticks" in arguments.only:
-        bench_tick_cpu(arguments.seconds, arguments.drives)
+        bench_tick_cpu(arguments.seconds, arguments.drives, arguments.rounds)
     if "rates" in arguments.only:
         bench_rates(arguments.rate_seconds, [(8, 10.0), (4, 1.0)], arguments.repeat)
     if "latency" in arguments.only:
