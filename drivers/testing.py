@@ -439,9 +439,11 @@ def check_ticks_never_wait(durations: list[float]) -> None:
 
     The median is what a tick costs (a tick doing bus I/O would cost at least one transaction,
     ~0.2 ms on TCP, ~3 ms on RTU). The max catches a tick that waited for an answer that did not
-    come: the shortest link timeout the tests use is 100 ms, so 40 ms is far from it, and leaves
-    room for the thread being descheduled on a loaded 2-core machine (seen: 16 ms beside two
-    CPU-bound processes). benchmarks/ has the tight figures.
+    come: the shortest link timeout the tests use is 100 ms, so no tick may reach 90 ms. A tick
+    the machine descheduled is long once in a while (seen: 16 ms beside two CPU-bound processes,
+    60 ms once beside the whole suite and one); a driver that waits on the link makes many ticks
+    long, so at most one tick in a hundred (and at least one) may take 40 ms or more.
+    benchmarks/ has the tight figures.
     """
     assert durations, "no ticks ran"
     ordered = sorted(durations)
@@ -449,7 +451,13 @@ def check_ticks_never_wait(durations: list[float]) -> None:
     # the cheapest one tells; one descheduled tick of two must not pass for the median.
     typical = ordered[len(ordered) // 2] if len(ordered) >= 10 else ordered[0]
     assert typical < 0.001, f"typical tick {typical * 1000:.2f} ms over {len(ordered)} ticks"
-    assert ordered[-1] < 0.040, f"longest tick {ordered[-1] * 1000:.2f} ms"
+    assert ordered[-1] < 0.090, f"longest tick {ordered[-1] * 1000:.2f} ms"
+    long_ticks = [duration for duration in ordered if duration >= 0.040]
+    allowed = max(1, len(ordered) // 100)
+    assert len(long_ticks) <= allowed, (
+        f"{len(long_ticks)} of {len(ordered)} ticks took 40 ms or more (at most {allowed}): "
+        f"{', '.join(f'{duration * 1000:.1f}' for duration in long_ticks)} ms"
+    )
 
 
 __all__ = [
