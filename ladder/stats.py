@@ -130,6 +130,9 @@ class LoopStats:
     interval_ms: float
     state: LoopState
     ticks: int  # operation() calls since the host started, over all restarts
+    #: Seconds from the first tick's due time to the last tick's start: the window ``ticks`` were
+    #: counted in (on the loop's own clock, so it holds however late the host's start or stop).
+    running_s: float
     iteration: int  # the iteration the next tick will get
     tick_rate_hz: float  # measured over the last few seconds
     lateness: Distribution
@@ -149,6 +152,7 @@ class LoopStats:
             "interval_ms": self.interval_ms,
             "state": self.state.value,
             "ticks": self.ticks,
+            "running_s": self.running_s,
             "iteration": self.iteration,
             "tick_rate_hz": self.tick_rate_hz,
             "lateness": self.lateness.as_dict(),
@@ -187,6 +191,8 @@ class StatsRecorder:
         self.stalls = 0
         self.last_error: LoopError | None = None
         self.realtime = "off"
+        self._first_due: float | None = None
+        self._last_started = 0.0
         self.rate_window_s = max(2.0, 3 * interval_ms / 1000.0)
         # tick-rate measurement: ticks and time at the start of the current window, and the
         # rate measured over the previous window
@@ -195,8 +201,12 @@ class StatsRecorder:
         self._rate = 0.0
 
     def record_tick(self, lateness_s: float, duration_s: float, now: float) -> None:
+        started = now - duration_s
         with self.lock:
             self.ticks += 1
+            self._last_started = started
+            if self._first_due is None:
+                self._first_due = started - lateness_s
             self.lateness.add(lateness_s if lateness_s > 0.0 else 0.0)
             self.duration.add(duration_s)
             mark = self._rate_mark_time
@@ -226,6 +236,7 @@ class StatsRecorder:
             duration = self.duration.copy()
             counters = (self.ticks, self.overruns, self.skipped, self.restarts, self.errors,
                         self.stalls, self.last_error, self.realtime)
+            running_s = 0.0 if self._first_due is None else self._last_started - self._first_due
         # sorting the windows happens outside the lock the loop thread takes after each tick
         ticks, overruns, skipped, restarts, errors, stalls, last_error, realtime = counters
         return LoopStats(
@@ -233,6 +244,7 @@ class StatsRecorder:
             interval_ms=self.interval_ms,
             state=state,
             ticks=ticks,
+            running_s=running_s,
             iteration=iteration,
             tick_rate_hz=rate,
             lateness=lateness.distribution(),

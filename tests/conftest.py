@@ -1,5 +1,6 @@
-"""Skips for the `vcan` and `multicast` markers, the shared CAN / namespace fixtures, and
-the ``require_tool`` fixture for tests that run an independent program as a peer."""
+"""Skips for the `vcan` and `multicast` markers, the `timing` marker for tests that use a timing
+fixture, the shared CAN / namespace fixtures, and the ``require_tool`` fixture for tests that run
+an independent program as a peer."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typing import Any
 import pytest
 
 from drivers.canbus import kernel_has_socketcan, network_interface_is_up
-from drivers.testing import (
+from tests.support import (
     NamespaceUnavailable,
     NetworkNamespace,
     ReadyProcess,
@@ -71,9 +72,17 @@ def required_tool(name: str, how_to_get: str) -> str:
     return path
 
 
+#: Fixtures whose tests judge real-time figures: such a test is a `timing` test (tools/test runs
+#: those one at a time, apart from the rest).
+TIMING_FIXTURES = frozenset({"ticks_never_wait"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by the markers added here
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     reasons: dict[str, str | None] = {}
     for item in items:
+        if TIMING_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.timing)
         if "vcan" in item.keywords:
             if "vcan" not in reasons:
                 reasons["vcan"] = vcan_skip_reason()

@@ -58,6 +58,7 @@ def run_plugin(tmp_path: Path, source: str, duration_s: float) -> tuple[subproce
     return result, json.loads(summary.read_text()) if summary.exists() else {}
 
 
+@pytest.mark.timing
 @pytest.mark.timeout(60)
 def test_a_loop_failing_every_tick_with_no_retry_delay_keeps_its_interval_and_stderr_small(tmp_path: Path):
     duration_s = 4.0
@@ -68,7 +69,7 @@ def test_a_loop_failing_every_tick_with_no_retry_delay_keeps_its_interval_and_st
           f"{len(result.stderr.encode())} bytes of stderr")
     assert result.returncode == 0, result.stderr[-3000:]
     # a restart waits for the next tick slot: at most one tick per 1 ms interval
-    assert loop["ticks"] <= summary["ran_s"] * 1000 + 2, loop["ticks"]
+    assert loop["ticks"] <= loop["running_s"] * 1000 + 1, loop
     assert loop["errors"] == loop["ticks"] and loop["restarts"] >= loop["ticks"] - 1
     # well under 1 MB for 30 s: the first three tracebacks, then a count every 10 s
     assert len(result.stderr.encode()) < 1_000_000 * duration_s / 30, len(result.stderr)

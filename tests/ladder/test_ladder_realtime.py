@@ -17,6 +17,8 @@ import pytest
 
 from ladder import CartDefinition, CartHost, LadderLogic, LoopState, use_ladder_logic
 
+pytestmark = pytest.mark.timing  # rates, lateness and drift of real threads
+
 WAIT_S = 10.0
 
 

@@ -47,6 +47,20 @@ def test_advance_runs_every_due_tick_in_due_time_then_declaration_order():
     host.stop()
 
 
+def test_a_loops_running_time_is_the_window_its_ticks_were_counted_in():
+    host = SteppedHost(ThreeLoops)
+    assert all(loop.running_s == 0.0 for loop in host.stats().values())  # no tick yet
+    host.start()
+    host.advance(1010)
+    stats = host.stats()
+    # ticks due at 0, 50, ..., 1000 ms: the window is from the first due time to the last start
+    assert stats["Control"].ticks == 21 and stats["Control"].running_s == pytest.approx(1.0)
+    assert stats["Battery"].running_s == pytest.approx(1.0)
+    assert stats["Diagnostics"].ticks == 2 and stats["Diagnostics"].running_s == pytest.approx(1.0)
+    host.stop()
+    assert host.stats()["Control"].as_dict()["running_s"] == pytest.approx(1.0)  # kept after stop
+
+
 def test_ten_minutes_of_loop_logic_in_well_under_a_second():
     host = SteppedHost(ThreeLoops)
     host.start()
