@@ -1,8 +1,8 @@
 """Benchmark of the CANopen CiA 402 driver's hot path, each figure beside a baseline of the same run.
 
-The simulated drives run in a child process (``carts.bench.BenchPeers``, as ``ladder bench``
-runs them): over SocketCAN vcan0 where it is up, else through a hub on 127.0.0.1
-(python-can-remote). CPU is ``time.thread_time()`` of the thread that does the work (user +
+The simulated drives run in a child process (``bench.BenchPeers``, as ``ladder bench``
+runs them): over SocketCAN vcan0 where it is up, else through a CAN hub on a private Unix socket
+(``drivers.canhub``). CPU is ``time.thread_time()`` of the thread that does the work (user +
 system), so the simulators' reactions and the GIL waits of other threads are not in it.
 
 1. ``ticks``: per-tick CPU of ``read()`` ×N, ``write()`` ×N and ``send_sync()`` for 1, 2, 4 and 8
@@ -48,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
 
-from carts.bench import BenchPeers, read_bench_settings  # noqa: E402
+from bench import BenchPeers, read_bench_settings  # noqa: E402
 from drivers.base import DriveState  # noqa: E402
 from drivers.canbus import CanBusSettings, open_can_bus  # noqa: E402
 from drivers.canopen.cia402 import Cia402State  # noqa: E402
@@ -92,11 +92,28 @@ def process_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def receive_thread(network: CanOpenNetwork) -> threading.Thread:
-    """The python-can notifier thread that dispatches the network's frames."""
-    readers = [reader for reader in network.network.notifier._readers if isinstance(reader, threading.Thread)]
-    assert len(readers) == 1, readers
-    return readers[0]
+def notifier_thread(notifier: can.Notifier, timeout_s: float = 5.0) -> int:
+    """The ident of the thread a python-can notifier delivers frames on (once one arrived)."""
+    delivered = threading.Event()
+    ident: list[int] = []
+
+    def capture(_message: can.Message) -> None:
+        if not ident:
+            ident.append(threading.get_ident())
+        delivered.set()
+
+    notifier.add_listener(capture)
+    try:
+        if not delivered.wait(timeout_s):
+            raise RuntimeError(f"no frame reached the notifier within {timeout_s} s")
+    finally:
+        notifier.remove_listener(capture)
+    return ident[0]
+
+
+def receive_thread(network: CanOpenNetwork) -> int:
+    """The ident of the python-can notifier thread that dispatches the network's frames."""
+    return notifier_thread(network.network.notifier)
 
 
 # --- simulated drives in a child process --------------------------------------------------------
@@ -263,7 +280,7 @@ def raw_ticks(bus_settings: CanBusSettings, count: int, ticks: int, period_s: fl
         raw.received = 0
         notifier = can.Notifier(bus, [raw.on_message_received], timeout=1.0)
         try:
-            (receiver,) = [reader for reader in notifier._readers if isinstance(reader, threading.Thread)]
+            receiver = notifier_thread(notifier)
             received_before = thread_cpu(receiver)
             sending = run_ticks(ticks, period_s, raw.send)
             receiving = (thread_cpu(receiver) - received_before) / ticks

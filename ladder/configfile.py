@@ -8,13 +8,8 @@ from __future__ import annotations
 
 import codecs
 import errno
-import sys
+import tomllib
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # Python 3.10
-    import tomli as tomllib
 
 from ladder.errors import LadderError
 from ladder.fields import short_repr

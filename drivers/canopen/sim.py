@@ -70,6 +70,7 @@ from drivers.canopen.network import (
     NMT_STOP,
 )
 from drivers.canopen.settings import BMS_EDS, DRIVE_EDS, packaged_eds
+from drivers.sim_commands import ArgumentParser, command_number, number_in, serve_commands
 
 logger = logging.getLogger("ladder.drivers.canopen.sim")
 
@@ -103,6 +104,36 @@ HOMING_SWITCHES: dict[int, tuple[str, int, bool]] = {
 SUPPORTED_HOMING_METHODS = frozenset(HOMING_SWITCHES) | {0, 35, 37}
 #: Objects whose value the drive's model changes with time: a read advances the model first.
 _LIVE_DRIVE_OBJECTS = frozenset({0x6041, 0x606C, 0x6064, 0x6077, 0x6061})
+
+
+# --- Where python canopen's LocalNode has no public hook -----------------------------------------
+# LocalNode answers NMT and SDO itself, in every state, and keeps what was written in its
+# ``data_store`` dict; it offers no way to be silent in STOPPED, to send boot-up on a reset, or to
+# go back to its defaults. These few functions are the only places that reach past its documented
+# API (add_node, subscribe, get_data, set_data, the nmt heartbeat calls); the CiA 301 tests of the
+# simulated nodes (tests/canopen/test_canopen_sim_cia301.py) run against both ends of pyproject's
+# canopen range in CI (tools/ranges), so a release that moves them is seen there first.
+
+
+def _take_over_nmt_and_sdo(network: canopen.Network, node: canopen.LocalNode) -> None:
+    """Unhook the NMT and SDO handlers ``network.add_node(node)`` subscribed for the node."""
+    network.unsubscribe(0, node.nmt.on_command)
+    network.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
+
+
+def _apply_nmt_command(node: canopen.LocalNode, can_id: int, data: bytes, timestamp: float) -> None:
+    """The NMT state change LocalNode makes for ``data`` (it sends the boot-up on a reset)."""
+    node.nmt.on_command(can_id, data, timestamp)
+
+
+def _answer_sdo(node: canopen.LocalNode, can_id: int, data: bytes, timestamp: float) -> None:
+    """LocalNode's own answer to an SDO request frame."""
+    node.sdo.on_request(can_id, data, timestamp)
+
+
+def _written_values(node: canopen.LocalNode) -> dict[int, dict[int, bytes]]:
+    """The raw values written to the node, by index and subindex (its defaults are not there)."""
+    return node.data_store
 
 
 @dataclass
@@ -199,8 +230,7 @@ class SimulatedNode:
         self.network = network
         network.add_node(self.node)
         # Take NMT and SDO over so that a silent node really is silent and resets send boot-up.
-        network.unsubscribe(0, self.node.nmt.on_command)
-        network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        _take_over_nmt_and_sdo(network, self.node)
         self._subscribe(0, self._on_nmt)
         self._subscribe(self.node.sdo.rx_cobid, self._on_sdo)
         self._subscribe(0x80, self._on_sync)
@@ -276,16 +306,17 @@ class SimulatedNode:
             other_node = (value & 0x7FF) - base
             if 1 <= other_node <= 127 and other_node != self.node_id:
                 own = (value & _COB_ID_FLAGS) | (base + self.node_id)
-                self.node.data_store.setdefault(index, {})[subindex] = variable.encode_raw(own)
+                _written_values(self.node).setdefault(index, {})[subindex] = variable.encode_raw(own)
                 rebased.append((index, subindex))
         return rebased
 
     def _reset(self, application: bool) -> None:
         with self._lock:
             self.node.nmt.stop_heartbeat()
-            for index in list(self.node.data_store):
+            written = _written_values(self.node)
+            for index in list(written):
                 if 0x1000 <= index < 0x2000 or application:
-                    del self.node.data_store[index]
+                    del written[index]
             self._rebase_cob_ids()
             self._pdo_dirty = True
             self._pending_rpdo.clear()
@@ -297,7 +328,7 @@ class SimulatedNode:
             self.node.nmt.send_command(NMT_RESET_NODE)  # state INITIALISING, sends the boot-up
             # Straight on to PRE-OPERATIONAL; the first heartbeat follows a little later, as a
             # heartbeat right behind the boot-up makes masters miss the boot-up.
-            self.node.nmt.on_command(0, bytes([NMT_PRE_OPERATIONAL, self.node_id]), 0.0)
+            _apply_nmt_command(self.node, 0, bytes([NMT_PRE_OPERATIONAL, self.node_id]), 0.0)
             self._refresh_pdos()
         if self._preop_timer is not None:
             self._preop_timer.cancel()
@@ -321,7 +352,7 @@ class SimulatedNode:
         elif command in (NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL):
             held: list[bytes] = []
             with self._lock:
-                self.node.nmt.on_command(can_id, data, timestamp)
+                _apply_nmt_command(self.node, can_id, data, timestamp)
                 if self.nmt_state != "OPERATIONAL":
                     self._pending_rpdo.clear()
                 if self.nmt_state in _SPEAKING_STATES:
@@ -338,7 +369,7 @@ class SimulatedNode:
         with self._lock:
             if self.silent or self.nmt_state not in _SPEAKING_STATES:
                 return  # CiA 301: no SDO in STOPPED (LocalNode alone would answer there too)
-            self.node.sdo.on_request(can_id, data, timestamp)
+            _answer_sdo(self.node, can_id, data, timestamp)
             self._refresh_pdos()  # a PDO parameter written just now is in force at once
 
     def stop_heartbeat(self) -> None:
@@ -464,7 +495,7 @@ class SimulatedNode:
 
     def _is_modelled(self, index: int, subindex: int) -> bool:
         """Whether the node computes ``index`` or holds a value written to it."""
-        return self.read_object(index, subindex) is not None or subindex in self.node.data_store.get(index, {})
+        return self.read_object(index, subindex) is not None or subindex in _written_values(self.node).get(index, {})
 
     def _mapped_bytes(self, pdo: _Pdo, index: int, subindex: int, bits: int) -> bytes:
         """One mapped object's bytes; what the node does not compute is its EDS value or 0."""
@@ -977,7 +1008,7 @@ class SimulatedCia402Drive(SimulatedNode):
 
     def _object_value(self, index: int, fallback: int, subindex: int = 0) -> int:
         try:
-            raw = self.node.data_store[index][subindex]
+            raw = _written_values(self.node)[index][subindex]
         except KeyError:
             raw = None
         try:
@@ -1339,7 +1370,7 @@ bus and runs until SIGTERM or SIGINT.
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """The simulator's command line; ``prog`` is the name it is called by."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog=prog or DEFAULT_PROG,
         description="Simulated CANopen nodes on a CAN bus: CiA 402 drives and battery BMSs, with\n"
                     "fault injection, for a controller to drive as it would drive real ones.",
@@ -1351,7 +1382,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     bus.add_argument("--interface", default=defaults.interface,
                      help=f"python-can interface (default: {defaults.interface})")
     bus.add_argument("--channel", default=defaults.channel, help=f"python-can channel (default: {defaults.channel})")
-    bus.add_argument("--bitrate", type=int, default=None, help="bit rate in bit/s, where the interface takes one")
+    bus.add_argument("--bitrate", type=number_in(1, 10_000_000, integer=True, what="a bit rate"), default=None,
+                     help="bit rate in bit/s, where the interface takes one")
     bus.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
                      help="a further keyword argument of the interface, e.g. port=43113 (repeatable)")
     nodes = parser.add_argument_group("nodes")
@@ -1361,9 +1393,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                        help="EDS file of the drives (default: the packaged CiA 402 velocity drive)")
     nodes.add_argument("--bms", type=_node_id, action="append", default=[], metavar="NODE_ID",
                        help="a simulated BMS at this node id (repeatable)")
-    nodes.add_argument("--bms-state-of-charge", type=float, default=90.0, metavar="PERCENT",
+    nodes.add_argument("--bms-state-of-charge", type=number_in(0, 100, what="a percentage"), default=90.0,
+                       metavar="PERCENT",
                        help="the BMS's state of charge at power-on (default: 90)")
-    nodes.add_argument("--bms-time-scale", type=float, default=1.0, metavar="FACTOR",
+    nodes.add_argument("--bms-time-scale", type=number_in(0, 1e6, above_low=True, what="a factor"), default=1.0,
+                       metavar="FACTOR",
                        help="how much faster than real time the pack discharges (default: 1)")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                         type=str.upper, help="what the simulator logs to standard error (default: WARNING)")
@@ -1387,23 +1421,27 @@ def apply_command(line: str, simulation: Simulation) -> str:
         elif verb == "silent" and arguments[1] in ("on", "off"):
             node.go_silent() if arguments[1] == "on" else node.resume(reboot=True)
         elif verb == "emcy":
-            node.send_emergency(int(arguments[1], 0), int(arguments[2], 0) if len(arguments) > 2 else 0x01)
+            node.send_emergency(int(command_number(arguments[1], 0, 0xFFFF, "an EMCY code", integer=True)),
+                                int(command_number(arguments[2], 0, 0xFF, "an error register", integer=True))
+                                if len(arguments) > 2 else 0x01)
         elif verb == "nmt" and arguments[1] in ("preop", "stopped"):
             node.leave_operational("PRE-OPERATIONAL" if arguments[1] == "preop" else "STOPPED")
         elif verb in ("fault", "stuck", "offset", "follow") and drive is None:
             return f"error node {node.node_id} is a {node.kind}, not a drive: {line!r}"
         elif verb == "fault":
-            drive.inject_fault(int(arguments[1], 0) if len(arguments) > 1 else 0x2310)
+            drive.inject_fault(int(command_number(arguments[1], 1, 0xFFFF, "an EMCY code", integer=True))
+                               if len(arguments) > 1 else 0x2310)
         elif verb == "stuck":
             drive.stop_following()
         elif verb == "offset":
-            drive.follow_with_offset(float(arguments[1]))
+            drive.follow_with_offset(command_number(arguments[1], -1e7, 1e7, "an offset"))
         elif verb == "follow":
             drive.follow()
         else:
             return f"error unknown command {line!r} (see --help)"
-    except (IndexError, ValueError, argparse.ArgumentTypeError):
-        return f"error bad arguments in {line!r} (see --help)"
+    except (IndexError, ValueError, argparse.ArgumentTypeError) as error:
+        detail = f": {error}" if str(error) and not isinstance(error, IndexError) else ""
+        return f"error bad arguments in {line.strip()!r}{detail} (see --help)"
     return f"ok {line.strip()}"
 
 
@@ -1419,8 +1457,14 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     duplicates = sorted({n for n in arguments.drive + arguments.bms if (arguments.drive + arguments.bms).count(n) > 1})
     if duplicates:
         parser.error(f"node id {duplicates[0]} is given twice")
-    if arguments.eds is not None and not os.path.isfile(arguments.eds):
-        parser.error(f"--eds {arguments.eds}: no such file")
+    if arguments.eds is not None:
+        if not os.path.isfile(arguments.eds):
+            parser.error(f"--eds {arguments.eds}: no such file")
+        try:
+            canopen.import_od(arguments.eds)
+        except Exception as error:  # noqa: BLE001 - whatever the EDS parser makes of a wrong file
+            parser.error(f"--eds {arguments.eds}: not an EDS file the simulator can read: "
+                         f"{type(error).__name__}: {str(error)[:200]}")
     logging.basicConfig(level=arguments.log_level, format="%(asctime)s %(name)s %(message)s")
     stop = threading.Event()
     for signal_number in (signal.SIGTERM, signal.SIGINT):
@@ -1447,13 +1491,8 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
         names = " ".join([f"drive:{n}" for n in arguments.drive] + [f"bms:{n}" for n in arguments.bms])
         print(f"ready {names}", flush=True)
 
-        def read_commands() -> None:
-            for line in sys.stdin:
-                answer = apply_command(line, simulation)
-                if answer:
-                    print(answer, flush=True)
-
-        threading.Thread(target=read_commands, name="canopen-sim-commands", daemon=True).start()
+        threading.Thread(target=serve_commands, args=(sys.stdin, lambda line: apply_command(line, simulation),
+                                                      sys.stdout), name="canopen-sim-commands", daemon=True).start()
         stop.wait()
     finally:
         simulation.stop()

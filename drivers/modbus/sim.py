@@ -25,8 +25,8 @@ Behaviour of the drive:
   (answers are dropped, though requests still act on the drive: a broken return path), ``delay_s`` (answers come late) and :meth:`SimulatedModbusServer.hold`
   (answers wait until :meth:`~SimulatedModbusServer.release`, for tests that need the driver's
   exchange to be busy at a known moment);
-- what the driver sent is kept: ``control_words`` (each control word written, in order, recent
-  ones) and ``fault_resets`` (rising edges of the reset bit).
+- what the driver sent is kept: ``control_words`` and ``setpoints`` (each written, in order,
+  recent ones) and ``fault_resets`` (rising edges of the reset bit).
 
 Unit ids: see :class:`SimulatedModbusServer` (no reply on RTU for another unit, 0x0B on TCP).
 
@@ -44,32 +44,27 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ipaddress
 import logging
 import signal
-import struct
 import sys
 import threading
 import time
+import tomllib
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # Python 3.10
-    import tomli as tomllib
-
 from pymodbus.constants import ExcCodes
 from pymodbus.framer import FramerType
-from pymodbus.pdu import ExceptionResponse
-from pymodbus.pdu.register_message import ReadHoldingRegistersRequest, ReadInputRegistersRequest
+from pymodbus.pdu import ExceptionResponse, ModbusPDU
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
-from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.config import ConfigError
 from drivers.modbus.registers import BatteryRegisterMap, DriveRegisterMap, RegisterSpec, register_map_from_config
+from drivers.sim_commands import ArgumentParser, command_number, number_in, serve_commands
 
 logger = logging.getLogger("ladder.drivers.modbus.sim")
 
@@ -81,7 +76,6 @@ _HOLDING_CODES = {3, 6, 16, 22, 23}
 #: offers only these. Any other is answered with exception 0x01 (illegal function).
 SUPPORTED_FUNCTIONS = frozenset({3, 4, 6, 16})
 _WRITE_FUNCTIONS = frozenset({6, 16})
-_MAX_READ_COUNT = 125  # Modbus Application Protocol V1.1b3, 6.3 and 6.4
 _SILENT = "silent"
 
 
@@ -247,6 +241,7 @@ class SimulatedDrive(_Peer):
         self.writes = 0
         self.fault_resets = 0
         self.control_words: deque[int] = deque(maxlen=1024)
+        self.setpoints: deque[float] = deque(maxlen=1024)  # each setpoint written (rpm), in order
 
     def _bit(self, word: int, bit: int) -> bool:
         return bool(word & (1 << bit))
@@ -302,6 +297,7 @@ class SimulatedDrive(_Peer):
             if abs(rpm) > self.dynamics.max_rpm:
                 return ExcCodes.ILLEGAL_VALUE
             self.setpoint_rpm = rpm
+            self.setpoints.append(rpm)
         if "control" in words:
             control = self.registers["control"].decode_raw(words["control"])
             reset_bit = self.register_map.control_fault_reset_bit
@@ -391,93 +387,73 @@ class SimulatedBattery(_Peer):
         }
 
 
-class _QuantityChecked:
-    """A register read with the standard's quantity rule: 1 to 125 registers, else exception 0x03.
+class _Refused(ExceptionResponse):
+    """A request the station rules refuse, standing in for it on its way through pymodbus.
 
-    pymodbus's own request classes refuse such a count while decoding, which makes the server
-    answer with a function code of 0 and exception 0x01 instead.
+    Returned by :meth:`_StationRules.trace_pdu` in place of the received request; pymodbus then
+    asks it for its answer (``datastore_update``, the hook every request has) and gets this
+    exception response, or, for ``silent``, a response that :meth:`_StationRules.trace_packet`
+    drops before it reaches the wire.
     """
 
-    address: int
-    count: int
-    function_code: int
+    def __init__(self, request: ModbusPDU, refusal: int | str) -> None:
+        self.silent = refusal == _SILENT
+        super().__init__(
+            request.function_code,
+            0 if self.silent else int(refusal),
+            device_id=request.dev_id,
+            transaction=request.transaction_id,
+        )
 
-    def decode(self, data: bytes) -> None:
-        self.address, self.count = struct.unpack(">HH", data[:4])
-
-    async def datastore_update(self, context: Any, device_id: int) -> Any:
-        if not 1 <= self.count <= _MAX_READ_COUNT:
-            return ExceptionResponse(self.function_code, ExcCodes.ILLEGAL_VALUE)
-        return await super().datastore_update(context, device_id)  # type: ignore[misc]
-
-
-class _ReadHoldingRegisters(_QuantityChecked, ReadHoldingRegistersRequest):
-    pass
+    async def datastore_update(self, context: Any, device_id: int) -> ModbusPDU:
+        return self
 
 
-class _ReadInputRegisters(_QuantityChecked, ReadInputRegistersRequest):
-    pass
+class _StationRules:
+    """The unit and function rules of a :class:`SimulatedModbusServer`, on pymodbus's tracers.
 
-
-class _StationRequestHandler(ServerRequestHandler):
-    """pymodbus's request handler behind the unit and function rules of :class:`SimulatedModbusServer`.
-
-    On TCP the MBAP header gives unit, function and length before pymodbus decodes anything, so
-    a request for another unit or of an unknown function is answered here; on RTU the frame must
-    be decoded first (only its function tells where it ends), so the rules apply to the decoded
-    request.
+    pymodbus servers take two documented callbacks, ``trace_pdu`` (each request decoded, each
+    response before it is framed; it returns the PDU to go on with) and ``trace_packet`` (the
+    bytes received and the bytes to send; it returns the bytes to go on with). Both run on the
+    server's event loop, and pymodbus frames and sends a response in one call, so a response
+    marked silent by ``trace_pdu`` is the very next packet ``trace_packet`` sees.
     """
 
-    server: Any  # the _StationServer that made this handler
+    def __init__(self, station: SimulatedModbusServer) -> None:
+        self.station = station
+        self._drop_next_packet = False
 
-    def callback_data(self, data: bytes, addr: tuple | None = None) -> int:
-        station: SimulatedModbusServer = self.server.station
-        if station.tcp is not None and len(data) >= 8:
-            transaction, protocol, length = struct.unpack(">HHH", data[:6])
-            if protocol == 0 and length >= 2 and len(data) >= 6 + length:
-                unit, function_code = data[6], data[7]
-                refusal = station.refusal(unit, function_code)
-                if refusal is not None:
-                    self._refuse(refusal, function_code, unit, transaction, addr)
-                    return 6 + length
-        return super().callback_data(data, addr)
+    def trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+        station = self.station
+        if not sending:
+            refusal = station.refusal(pdu.dev_id, pdu.function_code)
+            return pdu if refusal is None else _Refused(pdu, refusal)
+        if isinstance(pdu, _Refused):
+            self._drop_next_packet = pdu.silent
+        elif isinstance(pdu, ExceptionResponse) and station.is_not_answering(pdu.dev_id):
+            # pymodbus answers a frame it cannot decode (an unknown function code) itself, without
+            # a decoded request for trace_pdu to see; the unit rules still come first.
+            refusal = station.refusal(pdu.dev_id, pdu.function_code & 0x7F)
+            if refusal is None or refusal == _SILENT:  # None: a broadcast, never answered
+                self._drop_next_packet = True
+            else:
+                pdu.exception_code = int(refusal)
+        return pdu
 
-    async def handle_request(self) -> None:
-        request = self.last_pdu
-        station: SimulatedModbusServer = self.server.station
-        if request is not None and station.rtu_port is not None:
-            refusal = station.refusal(request.dev_id, request.function_code)
-            if refusal is not None:
-                self._refuse(refusal, request.function_code, request.dev_id, request.transaction_id, self.last_addr)
-                return
-        await super().handle_request()
-
-    def _refuse(self, refusal: int | str, function_code: int, unit: int, transaction: int, addr: tuple | None) -> None:
-        if refusal == _SILENT:
-            logger.debug("sim: no reply to function %d for unit %d", function_code, unit)
-            return
-        logger.debug("sim: exception %#04x to function %d for unit %d", refusal, function_code, unit)
-        self.server_send(ExceptionResponse(function_code, int(refusal), device_id=unit, transaction=transaction), addr)
+    def trace_packet(self, sending: bool, data: bytes) -> bytes:
+        if not sending:
+            return data
+        drop, self._drop_next_packet = self._drop_next_packet, False
+        if drop or self.station.silent:
+            return b""
+        return data
 
 
-class _StationServer:
-    """Makes a pymodbus server hand each connection to a :class:`_StationRequestHandler`."""
-
-    station: SimulatedModbusServer
-    trace_packet: Any
-    trace_pdu: Any
-    trace_connect: Any
-
-    def callback_new_connection(self) -> _StationRequestHandler:
-        return _StationRequestHandler(self, self.trace_packet, self.trace_pdu, self.trace_connect)
-
-
-class _TcpStationServer(_StationServer, ModbusTcpServer):
-    pass
-
-
-class _RtuStationServer(_StationServer, ModbusSerialServer):
-    pass
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
 
 
 class SimulatedModbusServer:
@@ -512,6 +488,9 @@ class SimulatedModbusServer:
     ) -> None:
         if (tcp is None) == (rtu_port is None):
             raise ValueError("give exactly one of tcp=(host, port) or rtu_port=PATH")
+        if tcp is not None and not _is_loopback(tcp[0]):
+            # Modbus has no credential: a simulated device is for this machine's own processes.
+            raise ValueError(f"a simulated Modbus TCP server listens on a loopback address only, got {tcp[0]!r}")
         units = [peer.device_id for peer in peers]
         for unit in units:
             if not 1 <= unit <= 247:
@@ -560,31 +539,28 @@ class SimulatedModbusServer:
             return int(ExcCodes.ILLEGAL_FUNCTION)
         return None
 
+    def is_not_answering(self, unit: int) -> bool:
+        """Whether requests for ``unit`` are refused whatever they ask (not simulated, or silent)."""
+        return unit not in self.units or unit in self.silent_units() or (unit == 0 and self.rtu_port is not None)
+
     def silent_units(self) -> set[int]:
         """Units whose peer is silent (fault injection: ``peer.silent``)."""
         return {peer.device_id for peer in self.peers if peer.silent}
-
-    def _trace_packet(self, sending: bool, data: bytes) -> bytes:
-        if sending and self.silent:
-            return b""
-        return data
 
     async def _serve(self) -> None:
         devices = [peer.device() for peer in self.peers]
         for peer, device in zip(self.peers, devices):
             device.action = self._delayed(peer)
-        checked_reads = [_ReadHoldingRegisters, _ReadInputRegisters]
-        server: _TcpStationServer | _RtuStationServer
+        rules = _StationRules(self)
+        tracers = {"trace_pdu": rules.trace_pdu, "trace_packet": rules.trace_packet}
+        server: ModbusTcpServer | ModbusSerialServer
         if self.tcp is not None:
-            server = _TcpStationServer(
-                devices, address=self.tcp, trace_packet=self._trace_packet, custom_pdu=checked_reads
-            )
+            server = ModbusTcpServer(devices, address=self.tcp, **tracers)
         else:
-            server = _RtuStationServer(
+            server = ModbusSerialServer(
                 devices, framer=FramerType.RTU, port=self.rtu_port, baudrate=self.baudrate,
-                trace_packet=self._trace_packet, custom_pdu=checked_reads, broadcast_enable=True,
+                broadcast_enable=True, **tracers,
             )
-        server.station = self
         self._stopped = asyncio.Event()
         self._released = asyncio.Event()
         self._released.set()
@@ -709,22 +685,24 @@ def _apply_command(line: str, server: SimulatedModbusServer) -> str:
     verb, arguments = words[0], words[1:]
     try:
         if verb == "fault" and drives:
+            code = int(command_number(arguments[0], 1, 0xFFFF, "a fault code (reset clears one)", integer=True))
             for drive in drives:
-                drive.inject_fault(int(arguments[0], 0))
+                drive.inject_fault(code)
         elif verb == "reset" and drives:
             for drive in drives:
                 drive.inject_fault(0)
-        elif verb == "stall" and drives:
+        elif verb == "stall" and drives and arguments[0] in ("on", "off"):
             for drive in drives:
                 drive.stall = arguments[0] == "on"
-        elif verb == "silent":
+        elif verb == "silent" and arguments[0] in ("on", "off"):
             server.silent = arguments[0] == "on"
         elif verb == "delay":
-            server.delay_s = float(arguments[0]) / 1000.0
+            server.delay_s = command_number(arguments[0], 0, 60_000, "a delay in ms") / 1000.0
         else:
             return f"error unknown command {line!r}"
-    except (IndexError, ValueError):
-        return f"error bad arguments in {line!r}"
+    except (IndexError, ValueError) as error:
+        detail = f": {error}" if str(error) and not isinstance(error, IndexError) else ""
+        return f"error bad arguments in {line!r}{detail}"
     return f"ok {line}"
 
 
@@ -767,6 +745,8 @@ def _read_config(path: str) -> dict:
             return tomllib.load(file)
     except OSError as error:
         raise ConfigError(f"config {path!r}", None, error.strerror or str(error)) from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config {path!r}", None, "not UTF-8 text (TOML files are UTF-8)") from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"config {path!r}", None, f"not valid TOML: {error}") from None
 
@@ -780,7 +760,7 @@ def _unit_in_table(config: dict, table: str | None) -> int | None:
 
 def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     """Run a simulated drive and/or BMS until SIGTERM/SIGINT (``--help`` says how)."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog=prog or "python -m drivers.modbus.sim",
         description=COMMAND_LINE_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -789,7 +769,8 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--tcp", metavar="HOST:PORT", help="serve Modbus TCP at HOST:PORT (port 0: any free port)")
     where.add_argument("--rtu", metavar="PATH", help="serve Modbus RTU on this serial port or pty")
-    parser.add_argument("--baudrate", type=int, default=115200, help="RTU baud rate (default: %(default)s)")
+    parser.add_argument("--baudrate", type=number_in(1, 10_000_000, integer=True, what="a baud rate"), default=115200,
+                        help="RTU baud rate (default: %(default)s)")
     parser.add_argument("--config", metavar="FILE", help="a cart config (TOML) whose register map to serve")
     parser.add_argument(
         "--table", metavar="NAME",
@@ -799,11 +780,12 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--drive-id", type=int, metavar="UNIT", help="the drive's unit id (default: the table's, else 1)")
     parser.add_argument("--bms-id", type=int, metavar="UNIT", help="the BMS's unit id (default: the table's, else 2)")
     parser.add_argument(
-        "--acceleration", type=float, default=3000.0, metavar="RPM_PER_S",
+        "--acceleration", type=number_in(0, 1e7, above_low=True, what="rpm per second"), default=3000.0,
+        metavar="RPM_PER_S",
         help="the drive's ramp in rpm per second (default: %(default)s)",
     )
     parser.add_argument(
-        "--state-of-charge", type=float, default=90.0, metavar="PERCENT",
+        "--state-of-charge", type=number_in(0, 100, what="a percentage"), default=90.0, metavar="PERCENT",
         help="the BMS's state of charge at start (default: %(default)s)",
     )
     arguments = parser.parse_args(argv)
@@ -844,7 +826,7 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
         if arguments.tcp:
             host, _, port_text = arguments.tcp.rpartition(":")
             try:
-                tcp = (host or "127.0.0.1", int(port_text))
+                tcp = (host.strip("[]") or "127.0.0.1", int(port_text))
             except ValueError:
                 parser.error(f"--tcp: expected HOST:PORT, got {arguments.tcp!r}")
             server = SimulatedModbusServer(peers, tcp=tcp)
@@ -862,13 +844,8 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
         return 1
     print(f"ready {server.address}", flush=True)
 
-    def read_commands() -> None:
-        for line in sys.stdin:
-            reply = _apply_command(line.strip(), server)
-            if reply:
-                print(reply, flush=True)
-
-    threading.Thread(target=read_commands, name="sim-commands", daemon=True).start()
+    threading.Thread(target=serve_commands, args=(sys.stdin, lambda line: _apply_command(line, server), sys.stdout),
+                     name="sim-commands", daemon=True).start()
     done.wait()
     server.stop()
     return 0

@@ -164,11 +164,7 @@ class McapStream:
             self._open_part()
 
     def _flush(self) -> None:
-        flush = getattr(self._writer, "flush", None)  # closes the open chunk (mcap >= 1.2)
-        if flush is not None:
-            flush()
-        elif self._file is not None:
-            self._file.flush()
+        self._writer.flush()  # closes the open chunk and flushes the file (mcap >= 1.5)
 
     def _close_part(self, final: Mapping[str, Mapping[str, str]] | None) -> None:
         writer, file = self._writer, self._file

@@ -17,7 +17,7 @@ from canopen.profiles.p402 import BaseNode402
 
 from drivers.canopen.settings import DRIVE_EDS, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 NODE = 3
 FACTOR = time_factor()

@@ -17,7 +17,7 @@ import can
 import pytest
 
 from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .conftest import THIRD_PARTY_EDS
 from .wire import Wire, from_node
