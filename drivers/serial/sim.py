@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import random
 import re
 import signal
@@ -66,7 +67,8 @@ from drivers.serial.protocol import (
     UNKNOWN_COMMAND,
     checksum,
 )
-from drivers.serial.ptypair import PtyPair
+from drivers.serial.ptypair import PtyPair, PtyPairError
+from drivers.sim_commands import ArgumentParser, number_in
 
 logger = logging.getLogger("ladder.drivers.serial.sim")
 
@@ -523,7 +525,7 @@ def _firmware_argument(text: str) -> tuple[int, int, int]:
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """The command line of :func:`main`."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog=prog or "python -m drivers.serial.sim",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -534,13 +536,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--pty-dir", metavar="DIR",
         help="make a pty pair in this folder (odrive-driver, odrive-device) and serve on the device end",
     )
-    parser.add_argument("--baudrate", type=int, default=115200, help="baud rate of the port (default: 115200)")
+    parser.add_argument("--baudrate", type=number_in(1, 10_000_000, integer=True, what="a baud rate"), default=115200,
+                        help="baud rate of the port (default: 115200)")
     parser.add_argument(
         "--firmware", type=_firmware_argument, default=".".join(map(str, DEFAULT_FIRMWARE)), metavar="X.Y.Z",
         help="firmware version to report in fw_version_* and to answer as (default: %(default)s)",
     )
     parser.add_argument(
-        "--acceleration-rpm-s", type=float, default=3000.0, metavar="RPM_S",
+        "--acceleration-rpm-s", type=number_in(0, 1e7, above_low=True, what="rpm per second"), default=3000.0,
+        metavar="RPM_S",
         help="how fast the velocity follows the command, in rpm per second (default: 3000)",
     )
     parser.add_argument("--garbage", action="store_true", help="answer every request with random bytes")
@@ -550,11 +554,18 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     """Run a simulated serial controller until SIGTERM/SIGINT (see the module docstring)."""
-    arguments = build_parser(prog).parse_args(argv)
+    parser = build_parser(prog)
+    arguments = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     pair = None
     if arguments.pty_dir:
-        pair = PtyPair(arguments.pty_dir, "odrive").start()
+        if not os.path.isdir(arguments.pty_dir):
+            parser.error(f"--pty-dir {arguments.pty_dir}: no such folder")
+        try:
+            pair = PtyPair(arguments.pty_dir, "odrive").start()
+        except (PtyPairError, OSError) as error:
+            print(f"error {error}", file=sys.stderr, flush=True)
+            return 1
         device_port, driver_port = pair.device_end, pair.driver_end
     else:
         device_port = driver_port = arguments.port
