@@ -105,7 +105,7 @@ def run_ladder_bench(cart: str, duration: float, workdir: Path, warmup: float = 
 
 def measure_response(steps: int) -> list[float]:
     """Seconds from a linear velocity command step to 90 % of it at the simulated wheels."""
-    from carts.bench import substitute
+    from bench import substitute
     from carts.diff_drive import DiffDriveCart
     from carts.common import wheel_mps_to_motor_rpm
     from drivers.canbus import CanBusSettings, open_can_bus

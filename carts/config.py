@@ -8,7 +8,7 @@ table or key, a missing required key or a value of the wrong type is a
 
 Two top-level tables belong to the ``ladder`` command rather than to the cart and are taken out
 before the cart sees its config: ``[loops]`` (interval overrides, see :mod:`ladder.plugins`) and
-``[bench]`` (the simulated peers a bench run starts, see :mod:`carts.bench`).
+``[bench]`` (the simulated peers a bench run starts, see :mod:`bench`).
 """
 
 from __future__ import annotations

@@ -4,6 +4,11 @@ A cart plugin subclasses :class:`CartDefinition`, declares IO fields, connects t
 ``init()`` and declares timed loops as nested :class:`LadderLogic` subclasses decorated with
 :func:`use_ladder_logic`. :class:`CartHost` runs each loop on its own thread at its interval;
 ``ladder.testing.SteppedHost`` runs them on a fake clock for tests.
+
+``ladder`` knows no bus and imports nothing of the project's other packages (``drivers``,
+``bench``, ``carts``); it finds carts, simulators and the bench through entry points
+(:mod:`ladder.plugins`). :mod:`ladder.session` is what a run of a cart is; :mod:`ladder.cli` the
+command around it.
 """
 
 from ladder.cart import CartDefinition, discover_loops

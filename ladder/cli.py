@@ -3,28 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import collections
-import enum
+import contextlib
 import inspect
-import json
 import logging
 import os
 import signal
 import sys
 import threading
-import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Iterator
+from typing import Any, Sequence
 
 from ladder import console
 from ladder.cart import discover_loops
-from ladder.configfile import key_text, read_toml
-from ladder.errors import CartInitError, FieldValueError, LadderError, StoppedDuringInitError
-from ladder.fields import FieldKind, fields_of
+from ladder.errors import CartInitError, LadderError
+from ladder.fields import fields_of
 from ladder.host import DEFAULT_SHUTDOWN_TIMEOUT_S, DEFAULT_STOP_GRACE_S, CartHost
 from ladder.plugins import (
-    BENCH_GROUP,
     SIMULATOR_GROUP,
     apply_loop_overrides,
     config_search_path,
@@ -35,8 +30,23 @@ from ladder.plugins import (
 )
 from ladder.recording.options import add_record_options, recording_settings
 from ladder.recording.plot import add_plot_command
-from ladder.stats import LoopState
-from ladder.toasts import Toast
+from ladder.session import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    EXIT_USAGE,
+    CartRun,
+    DashboardOptions,
+    RunHooks,
+    StopBudget,
+    bench_config,
+    check_bench,
+    check_no_placeholders,
+    check_script,
+    read_config,
+    run_cart,
+    start_bench_peers,
+    view_title,
+)
 
 logger = logging.getLogger("ladder.cli")
 
@@ -44,24 +54,12 @@ logger = logging.getLogger("ladder.cli")
 DEFAULT_BENCH_CART = "diff_drive"
 #: Libraries whose INFO records are kept out of the cart's log unless --log-level debug.
 NOISY_LIBRARIES = ("canopen", "can", "pymodbus")
-#: Config tables the command consumes itself; the cart never sees them.
-COMMAND_TABLES = ("loops", "bench")
 
 DASHBOARD_ORIGIN_HELP = (
     "another address pages may reach the dashboard by, e.g. https://cart.example behind a proxy "
     "(repeatable; its own address, IP addresses and this machine's name need none)"
 )
 
-#: Exit codes (README "The ladder command"). 0: a clean stop, including a stop asked for while
-#: init() still ran. 1: init() failed, every loop ended, or the stop was not clean (a loop stuck
-#: past the grace, shutdown() failing or overrunning its budget). 2: a bad plugin or config.
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
-#: How many delivered toasts the command keeps for its live view and summary (the newest).
-TOASTS_KEPT = 200
-#: How often a recorded bench samples its simulated devices (``--record``).
-RECORDED_DEVICES_INTERVAL_S = 0.1
 
 _SYSLOG_PRIORITY = {
     logging.CRITICAL: 2,
@@ -114,12 +112,6 @@ def configure_logging(level: str, log_format: str) -> None:
             logging.getLogger(library).setLevel(logging.WARNING)
 
 
-def read_config(path: str | None) -> dict[str, Any] | None:
-    if path is None:
-        return None
-    return read_toml(path)
-
-
 def parse_address(text: str) -> tuple[str, int]:
     """``HOST:PORT`` or ``PORT`` (on 127.0.0.1)."""
     host, _, port = text.rpartition(":")
@@ -132,124 +124,18 @@ def parse_address(text: str) -> tuple[str, int]:
     return (host.strip("[]") or "127.0.0.1", number)
 
 
-@dataclass(frozen=True)
-class DashboardOptions:
-    """Where to serve the dashboard, and the extra page origins it accepts (--dashboard-origin)."""
-
-    address: tuple[str, int]
-    allowed_origins: tuple[str, ...] = ()
-
-
-class CartRun:
-    """What one ``run`` / ``bench`` invocation is made of, resolved from the command line."""
-
-    def __init__(
-        self,
-        target: str | type,
-        config_path: str | None,
-        *,
-        bench: bool,
-        patch: Callable[[dict[str, Any] | None], dict[str, Any] | None] | None = None,
-    ) -> None:
-        """``target`` names the cart (or is its class); ``patch`` changes the config as read
-        (a scenario's ``[scenario.config]``) before anything is taken from it."""
-        self.target = target if isinstance(target, str) else f"{target.__module__}:{target.__qualname__}"
-        base_class = load_cart_class(target) if isinstance(target, str) else target
-        if config_path is None and bench:
-            packaged = packaged_configs(base_class).get("bench")
-            config_path = str(packaged) if packaged is not None else None
-            if packaged is None:
-                logger.info("no bench config for %s (looked for %s): running it with no config and "
-                            "no simulators; pass --config FILE for one", self.target,
-                            config_search_path(base_class, "bench"))
-        self.config_path = config_path
-        self.source = config_path or "config"
-        raw = read_config(config_path)
-        if patch is not None:
-            raw = patch(raw)
-        self.raw_config = raw
-        self.bench_table = (raw or {}).get("bench") if bench else None
-        self.cart_class = apply_loop_overrides(base_class, (raw or {}).get("loops"), self.source)
-        self.config: dict[str, Any] | None = None
-        if raw is not None:
-            self.config = {key: value for key, value in raw.items() if key not in COMMAND_TABLES}
-
-    def check_config(self, config: dict[str, Any] | None) -> None:
-        """Validate the cart's tables with the cart's own ``check_config`` (when it has one)."""
-        check = getattr(self.cart_class, "check_config", None)
-        if check is None or config is None:
-            return
-        try:
-            check(config, self.source)
-        except (ValueError, TypeError, LookupError) as error:
-            raise LadderError(str(error)) from None
-        except BaseException as error:  # noqa: BLE001 - a plugin's bug, even sys.exit(): exit 2, say so
-            raise LadderError(
-                f"cart {self.cart_class.__name__}: check_config failed: {type(error).__name__}: {error}"
-            ) from None
-
-
-def _start_bench_peers(run: CartRun) -> tuple[Any, Any]:
-    """Start the simulators a bench config names (the ``carts.bench`` plugin), or (None, None)."""
-    if run.bench_table is None:
-        return None, None
-    bench_module = load_registered(BENCH_GROUP, "peers", f"{run.source}: [bench]")
+@contextlib.contextmanager
+def _stop_on_signals(on_signal: Callable[[signal.Signals], Any]) -> Iterator[None]:
+    """Ctrl-C and SIGTERM call ``on_signal`` (instead of ending the process) while in the block:
+    a stop goes through the stop budget, shutdown() and the reports."""
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda number, _frame: on_signal(signal.Signals(number)))
     try:
-        return bench_module.start_bench(run.bench_table, run.config or {}, run.source)
-    except ValueError as error:
-        raise LadderError(str(error)) from None
-
-
-def _check_script(cart_class: type, script: Sequence[Any], source: str) -> None:
-    """Refuse a bench script that writes a field that is not upper IO, or a value the field's
-    own rules (:meth:`IOField.coerce`, as for a TOML value: no text for numbers) refuse."""
-    upper = {field.name: field for field in fields_of(cart_class) if field.kind is FieldKind.UPPER_IO}
-    for index, step in enumerate(script):
-        for name, value in step.set.items():
-            where = f"{source}: bench.script[{index}].set: {key_text(name)}"
-            if name not in upper:
-                raise LadderError(f"{where}: not an upper_io field of {cart_class.__name__} "
-                                  f"(upper_io: {', '.join(upper) or 'none'})")
-            try:
-                upper[name].coerce(value, parse_text=False)
-            except FieldValueError as error:
-                raise LadderError(f"{where}: {error.problem}") from None
-
-
-def _run_script(host: CartHost, script: Sequence[Any], started: float, stop: threading.Event,
-                recording: Any = None) -> None:
-    fields = {field.name: field for field in fields_of(host.cart_class)}
-    for index, step in enumerate(script):
-        if stop.wait(max(0.0, started + step.at_s - time.monotonic())):
-            return
-        # Checked by _check_script before the host started; coerce gives each value the field's type.
-        values = {name: fields[name].coerce(value, parse_text=False) for name, value in step.set.items()}
-        for name, value in values.items():
-            setattr(host.cart, name, value)
-        text = ", ".join(f"{name} = {value!r}" for name, value in values.items())
-        logger.info("bench script at %.1f s: %s", step.at_s, text)
-        if recording is not None:
-            recording.add_event("set", text, step=index, detail={"values": values})
-
-
-def _json_value(value: Any) -> Any:
-    if isinstance(value, enum.Enum):
-        return value.value
-    return str(value)
-
-
-def _write_summary(path: str, summary: dict[str, Any]) -> None:
-    with open(path, "w", encoding="utf-8") as file:
-        json.dump(summary, file, indent=2, default=_json_value)
-
-
-@dataclass(frozen=True)
-class StopBudget:
-    """How long a stop may take: ``grace_s`` for running ticks (or a running ``init()``), then
-    ``shutdown_timeout_s`` for ``shutdown()``."""
-
-    grace_s: float = DEFAULT_STOP_GRACE_S
-    shutdown_timeout_s: float = DEFAULT_SHUTDOWN_TIMEOUT_S
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _host_run(
@@ -264,48 +150,57 @@ def _host_run(
     """``recording``: the ``--record`` settings (``ladder.recording.RecordingSettings``) or None."""
     stop_requested = threading.Event()
     hosts: list[CartHost] = []  # told of a stop as well, so a running init() gives up
-    previous_handlers: dict[int, Any] = {}
     left_running: list[threading.Thread] = []
 
-    def request_stop(signum: int, _frame: Any) -> None:
-        logger.info("cart %s: %s received, stopping", run.cart_class.__name__, signal.Signals(signum).name)
+    def request_stop(signum: signal.Signals) -> None:  # Ctrl-C and SIGTERM: as stop()
+        logger.info("cart %s: %s received, stopping", run.cart_class.__name__, signum.name)
         stop_requested.set()
         for host in hosts:
             host.request_stop()
 
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous_handlers[signum] = signal.signal(signum, request_stop)
+    with _stop_on_signals(request_stop):
+        exit_code = _bench_and_run(run, duration, live, dashboard, summary_json, budget, recording,
+                                   stop_requested, hosts)
+        for host in hosts:
+            left_running += host.abandoned_threads
+    if left_running:
+        _end_process(exit_code, left_running)
+    return exit_code
+
+
+def _bench_and_run(run: CartRun, duration: float | None, live: bool, dashboard: DashboardOptions | None,
+                   summary_json: str | None, budget: StopBudget | None, recording: Any,
+                   stop_requested: threading.Event, hosts: list[CartHost]) -> int:
+    """Start the bench's simulators, run the cart, print its closing lines; the exit code."""
     peers = None
     try:
         try:
-            peers, bench_settings = _start_bench_peers(run)
+            peers, bench_settings = start_bench_peers(run)
         except LadderError:
             raise
         except Exception as error:  # noqa: BLE001 - a bus or pty that cannot be had: say why, exit 1
             logger.error("bench simulators could not start: %s", error)
             return EXIT_FAILURE
         script = bench_settings.script if bench_settings is not None else ()
-        try:
-            config = peers.substitute(run.config or {}) if peers is not None else run.config
-        except ValueError as error:  # a ${NAME.KEY} no simulator reported
-            raise LadderError(str(error)) from None
-        run.check_config(config)
-        _check_script(run.cart_class, script, run.source)
+        config = bench_config(run, peers)
+        check_script(run.cart_class, script, run.source)
         if peers is not None:
             for name, where in peers.where.items():
                 logger.info("simulator %s runs in the %s", name, where)
-        exit_code = _run_host(run, config, script, duration, live, dashboard, summary_json,
-                              stop_requested, peers, budget or StopBudget(), hosts, recording)
-        for host in hosts:
-            left_running += host.abandoned_threads
+        hooks = RunHooks(view=console.LiveView(view_title(run)) if live else None,
+                         on_dashboard=_announce_dashboard, on_init_failure=_report_init_failure)
+        outcome = run_cart(run, config, script, duration, dashboard, summary_json, stop_requested, peers,
+                           budget or StopBudget(), hosts, recording, hooks)
+        exit_code = outcome.exit_code
+        closing_summary = console.summary(outcome.stats)
+        if closing_summary:
+            print(closing_summary, flush=True)
+        if outcome.recording is not None:
+            print(outcome.recording.describe(), flush=True)
+        return exit_code
     finally:
         if peers is not None:
             peers.stop()
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
-    if left_running:
-        _end_process(exit_code, left_running)
-    return exit_code
 
 
 def _end_process(exit_code: int, left_running: Sequence[threading.Thread]) -> None:
@@ -323,181 +218,6 @@ def _end_process(exit_code: int, left_running: Sequence[threading.Thread]) -> No
     os._exit(exit_code)
 
 
-def _run_host(
-    run: CartRun,
-    config: dict[str, Any] | None,
-    script: Sequence[Any],
-    duration: float | None,
-    live: bool,
-    dashboard: DashboardOptions | None,
-    summary_json: str | None,
-    stop_requested: threading.Event,
-    peers: Any,
-    budget: StopBudget,
-    hosts: list[CartHost],
-    record: Any = None,
-) -> int:
-    cart_class = run.cart_class
-    host = CartHost(cart_class, config, stop_grace_s=budget.grace_s,
-                    shutdown_timeout_s=budget.shutdown_timeout_s)
-    hosts.append(host)
-    if stop_requested.is_set():
-        host.request_stop()
-    toasts: collections.deque[Toast] = collections.deque(maxlen=TOASTS_KEPT)
-    toasts_lock = threading.Lock()  # delivered on the toasts' thread, read on this one
-    view = console.LiveView(_view_title(run)) if live else None
-
-    def keep_toast(toast: Toast) -> None:
-        with toasts_lock:
-            toasts.append(toast)
-        if view is not None:
-            view.on_toast(toast)
-
-    def kept_toasts() -> list[Toast]:
-        with toasts_lock:
-            return list(toasts)
-
-    host.toasts.subscribe(keep_toast)
-    recording = _start_recording(record, host, run, peers) if record is not None else None
-    recording_report = None
-    server = None
-    exit_code = EXIT_OK
-    init_error: str | None = None
-    script_stop = threading.Event()
-    started = time.monotonic()
-    stopped = started
-    closing: dict[str, Any] = {}  # the fields and devices as the loops left them, before shutdown()
-
-    def snapshot() -> console.Snapshot:
-        return console.take_snapshot(cart_class, host.cart, host.stats(), time.monotonic() - started,
-                                     kept_toasts())
-
-    def look_before_shutdown() -> None:
-        closing["fields"] = _field_values(cart_class, host.cart)
-        closing["diagnostics"] = None  # a diagnostics() that never returns leaves this
-        closing["diagnostics"] = _diagnostics(host.cart)
-
-    try:
-        try:
-            host.start()
-        except StoppedDuringInitError as error:
-            logger.warning("%s", error)  # the operator's stop: not a failure
-            init_error = str(error)
-        except CartInitError as error:
-            _report_init_failure(error)
-            init_error = str(error)
-            exit_code = EXIT_FAILURE
-        else:
-            started = time.monotonic()
-            if dashboard is not None:
-                server = _start_dashboard(host, dashboard)
-            if script:
-                threading.Thread(target=_run_script, args=(host, script, started, script_stop, recording),
-                                 name="bench-script", daemon=True).start()
-            if view is not None:
-                view.dashboard_url = server.url if server is not None else None
-                view.start()
-                if view.interactive:  # the frame at once; a status line once there is a rate to show
-                    view.update(snapshot())
-            deadline = None if duration is None else started + duration
-            while not stop_requested.is_set() and not host.wait(0):
-                wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
-                if wait <= 0:
-                    break
-                stop_requested.wait(wait)
-                if view is not None and not stop_requested.is_set():
-                    view.update(snapshot())
-    finally:
-        script_stop.set()
-        if view is not None:
-            view.stop()
-        stop_started = time.monotonic()
-        host.stop(before_shutdown=look_before_shutdown if summary_json is not None else None)
-        stopped = time.monotonic()
-        if recording is not None:
-            recording_report = recording.stop()
-        if server is not None:
-            server.stop()
-    stats = host.stats()
-    closing_summary = console.summary(stats)
-    if closing_summary:
-        print(closing_summary, flush=True)
-    if recording_report is not None:
-        print(recording_report.describe(), flush=True)
-    if stats and init_error is None and all(loop.state is LoopState.ENDED for loop in stats.values()):
-        exit_code = EXIT_FAILURE
-    if host.stop_faults:
-        logger.error("the stop was not clean: %s", "; ".join(host.stop_faults))
-        exit_code = EXIT_FAILURE
-    if summary_json is not None:
-        if "fields" not in closing:  # the loops never ran: what init() left, after shutdown()
-            closing = {"fields": _field_values(cart_class, host.cart), "diagnostics": _diagnostics(host.cart)}
-        elif closing.get("diagnostics") is None:
-            closing["diagnostics"] = {"error": "diagnostics() did not return before shutdown()"}
-        ran_s = max(1e-9, stop_started - started)
-        _write_summary(summary_json, {
-            "cart": cart_class.__name__,
-            "target": run.target,
-            "config": run.config_path,
-            "exit_code": exit_code,
-            "init_error": init_error,
-            "ran_s": ran_s,
-            "stop_s": stopped - stop_started,
-            "loops": {
-                name: {**loop.as_dict(), "mean_rate_hz": loop.ticks / ran_s}
-                for name, loop in stats.items()
-            },
-            "ended_loops": host.ended_loops,
-            "stop_faults": list(host.stop_faults),
-            "fields": closing["fields"],  # both taken between the loops' stop and shutdown()
-            "toasts": [toast.describe() for toast in kept_toasts()],
-            "diagnostics": closing["diagnostics"],
-            "simulators": dict(peers.where) if peers is not None else {},
-            "recording": recording_report.as_dict() if recording_report is not None else None,
-        })
-    return exit_code
-
-
-def _view_title(run: CartRun) -> str:
-    title = f"cart {run.cart_class.__name__} ({run.target})"
-    if run.config_path:
-        path = Path(run.config_path)
-        try:
-            path = path.resolve().relative_to(Path.cwd())
-        except ValueError:
-            pass
-        title += f" config {path}"
-    return title
-
-
-def _start_recording(settings: Any, host: CartHost, run: CartRun, peers: Any) -> Any:
-    """Start recording ``host`` (before its ``init()``), with the bench's devices when there are."""
-    from ladder.recording import Recording
-
-    device_source = None
-    if peers is not None:
-        peers.start_sampling(RECORDED_DEVICES_INTERVAL_S)
-        device_source = peers.take_samples
-    run_info = {"command": "bench" if run.bench_table is not None else "run", "target": run.target,
-                "config": run.config_path}
-    return Recording(host, settings, run_info=run_info, device_source=device_source).start()
-
-
-def _field_values(cart_class: type, cart: Any) -> dict[str, Any]:
-    if cart is None:
-        return {}
-    return {io_field.name: getattr(cart, io_field.name) for io_field in fields_of(cart_class)}
-
-
-def _diagnostics(cart: Any) -> Any:
-    if cart is None:
-        return {}
-    try:
-        return dict(cart.diagnostics())
-    except Exception as error:  # noqa: BLE001 - a summary must still be written
-        return {"error": str(error)}
-
-
 def _report_init_failure(error: CartInitError) -> None:
     """One line on stderr: ``ladder: cart X: init() failed: <message>``.
 
@@ -507,23 +227,12 @@ def _report_init_failure(error: CartInitError) -> None:
     error_line(str(error))
 
 
-def _start_dashboard(host: CartHost, options: DashboardOptions) -> Any:
-    """Serve the dashboard and show its write token once; the server, or None.
+def _announce_dashboard(server: Any) -> None:
+    """Show the dashboard's write token once, before the live view starts and never in it.
 
-    The token goes to stderr, before the live view starts and never into it. Under systemd
-    (``JOURNAL_STREAM``) stderr is the journal, which others may read: the token goes to a file
-    only the service's user can read, and the log names the file.
+    Under systemd (``JOURNAL_STREAM``) stderr is the journal, which others may read: the token
+    goes to a file only the service's user can read, and the log names the file.
     """
-    from ladder.dashboard import start_dashboard
-
-    try:
-        server = start_dashboard(host, options.address, allowed_origins=options.allowed_origins)
-    except NotImplementedError:
-        logger.warning("the web dashboard is not available in this build; running without it")
-        return None
-    except OSError as error:
-        logger.warning("could not serve the dashboard on %s:%d: %s; running without it", *options.address, error)
-        return None
     if os.environ.get("JOURNAL_STREAM"):
         try:
             path = server.write_token_file()
@@ -531,9 +240,8 @@ def _start_dashboard(host: CartHost, options: DashboardOptions) -> Any:
             logger.warning("dashboard %s: cannot write the token file (%s); the page stays read-only", server.url, error)
         else:
             logger.info("dashboard %s: token for writes in %s (readable by this user only)", server.url, path)
-        return server
+        return
     print(f"dashboard: {server.url} (token for writes: {server.token})", file=sys.stderr, flush=True)
-    return server
 
 
 def dashboard_options(address: str, origins: Sequence[str] | None) -> DashboardOptions:
@@ -579,7 +287,7 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
     0 when every expectation of every scenario held, 1 when one did not (or a run failed),
     2 when a scenario file is bad (every file is checked before any runs).
     """
-    from ladder.scenario import ScenarioError, load_scenario, run_scenario
+    from ladder.scenario import ScenarioError, load_scenario
     from ladder.scenario.junit import write_junit
 
     plot_target = Path(arguments.plot) if arguments.plot else None
@@ -601,22 +309,16 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
         return EXIT_USAGE
     records = _scenario_recordings(arguments, scenarios)
     results = []
-    for scenario in scenarios:
-        plot = None
-        if plot_target is not None:
-            if len(scenarios) == 1 and plot_target.suffix.lower() == ".png":
-                plot = plot_target
-            else:
-                plot_target.mkdir(parents=True, exist_ok=True)
-                plot = plot_target / f"{Path(scenario.source).name.removesuffix('.scenario.toml')}.png"
-        print(f"scenario {scenario.name!r}: running {scenario.duration_s:g} s (seed {scenario.seed})", flush=True)
-        result = run_scenario(scenario, plot=plot, record=records.get(scenario.source))
-        results.append(result)
-        print(result.report(), flush=True)
-        if result.plot_path is not None:
-            print(f"timeline picture: {result.plot_path}", flush=True)
-        if result.recording is not None:
-            print(result.recording.describe(), flush=True)
+    stop = threading.Event()
+    with _stop_on_signals(lambda signum: (logger.info("%s received: stopping the scenario", signum.name),
+                                          stop.set())):
+        for scenario in scenarios:
+            if stop.is_set():
+                print(f"scenario {scenario.name!r}: not run (interrupted)", flush=True)
+                continue
+            results.append(_run_one_scenario(scenario, scenarios, plot_target, records, stop))
+    if stop.is_set():
+        print("interrupted: the runs were stopped before their end; an interrupted run did not pass", flush=True)
     if arguments.junit:
         write_junit(results, arguments.junit)
         print(f"JUnit report: {arguments.junit}", flush=True)
@@ -624,7 +326,29 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
     if len(results) > 1:
         print(f"{len(results) - len(failed)} of {len(results)} scenarios passed"
               + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
-    return EXIT_FAILURE if failed else EXIT_OK
+    return EXIT_FAILURE if failed or stop.is_set() else EXIT_OK
+
+
+def _run_one_scenario(scenario: Any, scenarios: Sequence[Any], plot_target: Path | None,
+                      records: dict[str, Any], stop: threading.Event) -> Any:
+    """Run one scenario of ``ladder bench --scenario``, printing its verdict; its result."""
+    from ladder.scenario import run_scenario
+
+    plot = None
+    if plot_target is not None:
+        if len(scenarios) == 1 and plot_target.suffix.lower() == ".png":
+            plot = plot_target
+        else:
+            plot_target.mkdir(parents=True, exist_ok=True)
+            plot = plot_target / f"{Path(scenario.source).name.removesuffix('.scenario.toml')}.png"
+    print(f"scenario {scenario.name!r}: running {scenario.duration_s:g} s (seed {scenario.seed})", flush=True)
+    result = run_scenario(scenario, plot=plot, record=records.get(scenario.source), stop=stop)
+    print(result.report(), flush=True)
+    if result.plot_path is not None:
+        print(f"timeline picture: {result.plot_path}", flush=True)
+    if result.recording is not None:
+        print(result.recording.describe(), flush=True)
+    return result
 
 
 def _scenario_recordings(arguments: argparse.Namespace, scenarios: Sequence[Any]) -> dict[str, Any]:
@@ -663,18 +387,11 @@ def command_sim(arguments: argparse.Namespace) -> int:
 def _check_one_config(cart_class: type, target: str, path: str) -> None:
     run = CartRun(target, path, bench=True)
     if run.bench_table is None:
+        check_no_placeholders(run.config, run.source)
         run.check_config(run.config)
         print(f"config {path}: ok")
     else:
-        bench_module = load_registered(BENCH_GROUP, "peers", f"{run.source}: [bench]")
-        try:
-            settings = bench_module.read_bench_settings(run.bench_table, run.source, run.config or {})
-            stand_ins = bench_module.expected_values(settings)
-            config = bench_module.substitute(run.config or {}, stand_ins, run.source)
-        except ValueError as error:
-            raise LadderError(str(error)) from None
-        run.check_config(config)
-        _check_script(run.cart_class, settings.script, run.source)
+        settings = check_bench(run)
         names = ", ".join(f"{s.kind} {s.name}" for s in settings.simulators) or "none"
         print(f"config {path}: ok (bench simulators: {names})")
 

@@ -15,10 +15,7 @@ import logging
 import sys
 import threading
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Generic, Hashable, Sequence, TypeVar
-
-if TYPE_CHECKING:
-    from ladder.runner import LoopRunner
+from typing import Any, Callable, Generic, Hashable, Protocol, Sequence, TypeVar
 
 CartT = TypeVar("CartT")
 ValueT = TypeVar("ValueT")
@@ -98,6 +95,13 @@ class _DaemonState:
     tripped: bool = False
 
 
+class LoopBinding(Protocol):
+    """What a loop object needs of the runner that ticks it (``ladder.runner.LoopRunner``)."""
+
+    def report_fork_failure(self, error: Exception) -> None:
+        """An ``isochronous_fork`` action raised ``error`` on its worker thread."""
+
+
 class LadderLogic(Generic[CartT]):
     """Base class of a timed loop. Subclass it inside a cart and decorate with use_ladder_logic.
 
@@ -113,7 +117,7 @@ class LadderLogic(Generic[CartT]):
 
     # --- runtime wiring -----------------------------------------------------------------------
 
-    def _ladder_bind(self, cart: CartT, runner: LoopRunner) -> None:
+    def _ladder_bind(self, cart: CartT, runner: LoopBinding) -> None:
         self.cart = cart
         self.priority_actions = PriorityActions()
         self._ladder_runner = runner

@@ -15,7 +15,7 @@ import can
 import pytest
 
 from drivers.canbus import CanBusSettings, open_can_bus
-from drivers.testing import (
+from tests.support import (
     PYTHON,
     NamespaceUnavailable,
     ReadyProcess,

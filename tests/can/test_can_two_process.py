@@ -16,7 +16,7 @@ import can
 import canopen
 import pytest
 
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 HERE = Path(__file__).parent
 FRAME_ECHO_PEER = HERE / "frame_echo_peer.py"

@@ -1,10 +1,10 @@
-"""drivers.testing: ready-line processes and private network namespaces."""
+"""tests.support: ready-line processes and private network namespaces."""
 
 from __future__ import annotations
 
 import pytest
 
-from drivers.testing import PeerProcessError, python_process
+from tests.support import PeerProcessError, python_process
 
 
 def test_a_peer_that_dies_before_ready_reports_its_status_and_output() -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.testing import PYTHON, start_ready_process, time_factor
+from tests.support import PYTHON, start_ready_process, time_factor
 
 REPO = Path(__file__).resolve().parents[2]
 FACTOR = time_factor()

@@ -18,7 +18,7 @@ from drivers.base import DriveState
 from drivers.canbus import CanBusSettings
 from drivers.canopen import CanOpenNetwork, CanOpenNetworkSettings, Cia402Drive, Cia402DriveSettings
 from drivers.canopen.sim import SimulatedCia402Drive, Simulation
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 FACTOR = time_factor()
 TICK_S = 0.02 * FACTOR

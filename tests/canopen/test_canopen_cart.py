@@ -38,7 +38,6 @@ from drivers.canopen.network import CanOpenNetwork
 from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
 from drivers.canopen.sim import SimulatedCia402Drive, Simulation
 from drivers.config import settings_from_mapping
-from drivers.testing import time_factor
 from ladder import (
     CartDefinition,
     CartHost,
@@ -49,6 +48,7 @@ from ladder import (
     upper_io,
     use_ladder_logic,
 )
+from tests.support import time_factor
 
 FACTOR = time_factor()
 TIMING_IS_JUDGED = FACTOR == 1  # only on a normal host, never in the emulated VM

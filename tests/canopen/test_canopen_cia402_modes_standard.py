@@ -23,7 +23,7 @@ from drivers.base import DriveState
 from drivers.canopen.cia402 import describe_mode, homing_status
 from drivers.canopen.settings import DRIVE_EDS, MODE_OF_NUMBER, interpolation_time_period, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .conftest import SYNC_TIMEOUT_PERIODS, TickLoop, received_frames
 from .wire import Wire

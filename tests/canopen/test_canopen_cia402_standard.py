@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import random
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import can
 import canopen
@@ -19,7 +19,7 @@ from drivers.base import WantedState
 from drivers.canopen.cia402 import Cia402State, decode_statusword, next_controlword
 from drivers.canopen.settings import DRIVE_EDS, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .wire import Wire
 

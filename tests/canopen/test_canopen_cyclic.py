@@ -21,7 +21,7 @@ from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.settings import DRIVE_EDS, Cia402DriveSettings, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
 from drivers.config import ConfigError, settings_from_mapping
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .conftest import SYNC_TIMEOUT_PERIODS, TICK_S, TickLoop
 from .wire import Wire

@@ -18,7 +18,7 @@ from drivers.base import DriverError, DriveState, WantedState
 from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.settings import DRIVE_EDS, Cia402DriveSettings, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .conftest import SYNC_TIMEOUT_PERIODS, TickLoop
 

@@ -17,6 +17,7 @@ import can
 import pytest
 
 from drivers.canopen.sim import SimulatedCia402Drive
+
 from .conftest import TickLoop, received_frames
 
 NODE = 5

@@ -22,7 +22,7 @@ from drivers.canopen.cia402 import Cia402State
 from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.settings import DRIVE_EDS, Cia402DriveSettings, Cia402Mode, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 from .conftest import SYNC_TIMEOUT_PERIODS, TickLoop, received_frames
 from .wire import Wire

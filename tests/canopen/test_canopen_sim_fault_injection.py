@@ -14,7 +14,7 @@ import pytest
 from drivers.canopen.cia402 import Cia402State
 from drivers.canopen.settings import BMS_EDS, DRIVE_EDS, packaged_eds
 from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 FACTOR = time_factor()
 DRIVE_NODE = 4

@@ -12,7 +12,7 @@ from drivers.canbus import open_can_bus
 from drivers.canopen.drive import Cia402Drive
 from drivers.canopen.network import CanOpenNetwork
 from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings
-from drivers.testing import (
+from tests.support import (
     MULTICAST_GROUP,
     MULTICAST_PORT,
     PYTHON,

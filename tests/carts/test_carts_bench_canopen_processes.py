@@ -2,25 +2,25 @@
 
 A ``virtual`` bus exists inside one process. With ``simulators_in = "auto"`` (or ``"process"``)
 and a cart whose bus is ``${NAME.interface}`` / ``${NAME.channel}``, the nodes run in a child
-process and the cart reaches them over SocketCAN vcan0 where it is up, else through a hub on
-127.0.0.1 (python-can-remote). ``"cart"`` keeps them in the cart's process on the virtual bus.
+process and the cart reaches them over SocketCAN vcan0 where it is up, else through a CAN hub on a
+private Unix socket (drivers/canhub.py). ``"cart"`` keeps them in the cart's process on the virtual bus.
 The frames are checked with python canopen's own master, not with our driver.
 """
 
 from __future__ import annotations
 
-import socket
+import stat
 from pathlib import Path
 
 import canopen
 import pytest
 
-import carts.bench
-from carts.bench import BenchPeers, read_bench_settings
-from drivers.canbus import CanBusHub, CanBusSettings, open_can_bus
-from drivers.testing import time_factor
+import bench
+from bench import BenchPeers, read_bench_settings
+from drivers.canbus import CanBusSettings, open_can_bus
 from ladder.configfile import read_toml
 from ladder.scenario import run_scenario
+from tests.support import inet_sockets_of, time_factor
 
 REPO = Path(__file__).resolve().parents[2]
 DIFF_DRIVE_BENCH = REPO / "carts" / "configs" / "diff_drive.bench.toml"
@@ -55,22 +55,6 @@ def device_type_over(bus_settings: CanBusSettings, node_id: int) -> int:
         network.disconnect()
 
 
-def listening_addresses(port: int) -> set[str]:
-    """The local addresses a TCP socket listens on at ``port`` (from /proc/net/tcp, tcp6)."""
-    found = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = Path(table).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            local, state = line.split()[1], line.split()[3]
-            address, hex_port = local.split(":")
-            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
-                found.add(address)
-    return found
-
-
 @pytest.mark.timeout(60)
 def test_auto_runs_nodes_of_a_virtual_bus_in_a_child_process_reached_across_processes():
     peers = start_peers("auto", {"can": PLACEHOLDER_BUS}, "processes-auto")
@@ -79,11 +63,13 @@ def test_auto_runs_nodes_of_a_virtual_bus_in_a_child_process_reached_across_proc
         values = peers.values["can"]
         reached = peers.substitute({"can": PLACEHOLDER_BUS})["can"]["bus"]
         assert reached == {"interface": values["interface"], "channel": values["channel"]}
-        if values["interface"] == "remote":
-            host, port = values["channel"].removeprefix("ws://").rstrip("/").rsplit(":", 1)
-            assert host == "127.0.0.1"
-            # Its server has no authentication: it must not listen on any other address.
-            assert listening_addresses(int(port)) == {"0100007F"}, listening_addresses(int(port))
+        if values["interface"] == "ladder_hub":
+            socket_path = Path(values["channel"])
+            assert stat.S_IMODE(socket_path.parent.stat().st_mode) == 0o700, "the hub's door: this user only"
+            assert socket_path.name == "processes-auto.sock"
+            # No port for a browser or another user: the child process holds no TCP or UDP socket.
+            child = int(peers.where["can"].split()[2])
+            assert inet_sockets_of(child) == set(), peers.where
         else:
             assert values == {"interface": "socketcan", "channel": "vcan0"}
         bus = CanBusSettings(interface=values["interface"], channel=values["channel"])
@@ -107,7 +93,7 @@ def test_cart_keeps_the_nodes_in_this_process_on_the_virtual_bus():
 @pytest.mark.parametrize("simulators_in", ["auto", "process"])
 def test_a_cart_that_names_the_virtual_bus_itself_keeps_the_nodes_beside_it(simulators_in, caplog):
     literal = {"bus": {"interface": "virtual", "channel": "processes-literal"}}
-    with caplog.at_level("INFO", logger="ladder.carts.bench"):
+    with caplog.at_level("INFO", logger="ladder.bench"):
         peers = start_peers(simulators_in, {"can": literal}, "processes-literal")
     try:
         assert peers.where["can"] == "cart process"
@@ -117,46 +103,17 @@ def test_a_cart_that_names_the_virtual_bus_itself_keeps_the_nodes_beside_it(simu
         peers.stop()
 
 
-def test_a_hub_refuses_an_address_other_than_loopback():
-    for host in ("0.0.0.0", "192.0.2.1", "localhost.example", ""):
-        with pytest.raises(ValueError, match=f"listens on a loopback address only, got host {host!r}"):
-            CanBusHub("x", host=host)
-
-
-@pytest.mark.timeout(60)
-def test_a_hub_carries_frames_both_ways_between_its_clients_and_its_own_buses():
-    with CanBusHub("hub-both-ways") as hub:
-        local = open_can_bus(CanBusSettings(interface="virtual", channel="hub-both-ways"))
-        first, second = open_can_bus(hub.client_settings), open_can_bus(hub.client_settings)
-        try:
-            import can
-
-            first.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
-            for receiver in (local, second):
-                message = receiver.recv(5.0 * time_factor())
-                assert message is not None and (message.arbitration_id, bytes(message.data)) == (0x181, b"\x01\x02")
-            local.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
-            for receiver in (first, second):
-                message = receiver.recv(5.0 * time_factor())
-                assert message is not None and message.arbitration_id == 0x080
-        finally:
-            for bus in (first, second, local):
-                bus.shutdown()
-    with pytest.raises(OSError):  # stopped: nothing listens there any more
-        socket.create_connection(("127.0.0.1", hub.port), timeout=2.0).close()
-
-
 @pytest.mark.timeout(120)
 def test_a_reference_scenario_passes_with_its_nodes_in_a_child_process(monkeypatch):
     started: list[BenchPeers] = []
-    original = carts.bench.start_bench
+    original = bench.start_bench
 
     def recording_start_bench(*arguments, **keywords):
         peers, settings = original(*arguments, **keywords)
         started.append(peers)
         return peers, settings
 
-    monkeypatch.setattr(carts.bench, "start_bench", recording_start_bench)
+    monkeypatch.setattr(bench, "start_bench", recording_start_bench)
     result = run_scenario(REPO / "carts" / "scenarios" / "diff_drive_heartbeat_lost.scenario.toml")
     assert result.passed, result.report()
     # The fault (the left drive's heartbeat stopped) went over the control channel to the child.
@@ -167,8 +124,9 @@ def test_a_reference_scenario_passes_with_its_nodes_in_a_child_process(monkeypat
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("simulators_in, bus_prefix", [
     ("cart", "can virtual:diff-drive-bench"),
-    ("auto", ("can remote:ws://127.0.0.1:", "can socketcan:vcan0")),
+    ("auto", ("can ladder_hub:/", "can socketcan:vcan0")),
 ])
+@pytest.mark.timing
 def test_the_reference_cart_runs_at_rate_and_speed_either_way(ladder, tmp_path, simulators_in, bus_prefix):
     text = DIFF_DRIVE_BENCH.read_text()
     assert 'simulators_in = "auto"' in text
@@ -180,7 +138,9 @@ def test_the_reference_cart_runs_at_rate_and_speed_either_way(ladder, tmp_path, 
     assert result.returncode == 0, result
     summary = result.summary
     control = summary["loops"]["Control"]
-    assert 0.9 * 50 * summary["ran_s"] <= control["ticks"] <= 50 * summary["ran_s"] + 2, control
+    # At least the rate over the run; never more ticks than the loop's own window holds (the
+    # host's start and stop may take a while beside a busy process, and the loops tick on).
+    assert 0.9 * 50 * summary["ran_s"] <= control["ticks"] <= 50 * control["running_s"] + 1, control
     assert control["restarts"] == 0 and control["errors"] == 0
     assert summary["fields"]["linear_velocity"] == pytest.approx(0.5, abs=0.03), summary["fields"]
     (bus,) = [name for name in summary["diagnostics"] if name.startswith("can ")]

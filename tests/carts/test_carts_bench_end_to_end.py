@@ -22,6 +22,7 @@ CARTS = [
 ]
 
 
+@pytest.mark.timing
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("cart, speed_field, commanded", CARTS)
 def test_bench_runs_the_cart_at_its_rates_and_reaches_the_commanded_speed(ladder, cart, speed_field, commanded):
@@ -35,10 +36,9 @@ def test_bench_runs_the_cart_at_its_rates_and_reaches_the_commanded_speed(ladder
     assert set(loops) == set(RATES_HZ), result
     for name, rate in RATES_HZ.items():
         loop = loops[name]
-        expected_ticks = rate * summary["ran_s"]
-        # A tick is due at start + k * interval, so the count is exact up to the last one; the
-        # margin is for a loaded 2-core machine, not for drift.
-        assert expected_ticks * 0.9 <= loop["ticks"] <= expected_ticks + 2, (name, loop["ticks"], result)
+        # A tick is due at start + k * interval, so within the loop's own window the count is
+        # exact up to the last one; the lower margin is for a loaded 2-core machine, not for drift.
+        assert rate * summary["ran_s"] * 0.9 <= loop["ticks"] <= rate * loop["running_s"] + 1, (name, loop, result)
         assert loop["restarts"] == 0 and loop["errors"] == 0, (name, loop["last_error"])
         assert loop["skipped"] == 0
     # Parseable closing lines as well, for someone reading the terminal.
@@ -82,6 +82,6 @@ def test_the_summary_shows_the_devices_as_they_were_while_the_loops_ran(ladder):
     assert devices["bms"]["state"] != "offline", devices["bms"]
     # The CAN bus the nodes were reached over: their process's, not a virtual bus of the cart's.
     (bus,) = [name for name in devices if name.startswith("can ")]
-    assert bus.startswith(("can remote:ws://127.0.0.1:", "can socketcan:vcan0")), devices
+    assert bus.startswith(("can ladder_hub:/", "can socketcan:vcan0")), devices
     assert devices[bus]["state"] == "open"
     assert result.summary["fields"]["drive_states"] == "left=enabled right=enabled"

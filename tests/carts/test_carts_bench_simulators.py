@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 from pymodbus.client import ModbusTcpClient
 
-from carts.bench import BenchPeers, read_bench_settings
+from bench import BenchPeers, read_bench_settings
 from drivers.config import ConfigError
 from drivers.modbus import ModbusBattery, ModbusBatterySettings, ModbusLinkSettings
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 
 @pytest.mark.parametrize("simulators_in", ["cart", "process"])

@@ -10,7 +10,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from ladder import CartHost
 
 from carts.modbus_vfd import ModbusVfdCart
 from carts.serial_drive import SerialDriveCart
@@ -18,6 +17,7 @@ from drivers.base import DriveState
 from drivers.modbus.sim import DriveDynamics, SimulatedDrive, SimulatedModbusServer
 from drivers.serial.ptypair import PtyPair
 from drivers.serial.sim import SimulatedSerialDrive
+from ladder import CartHost
 
 SPEED_MPS = 0.5
 
@@ -51,7 +51,9 @@ def modbus_peer() -> Iterator[tuple[SimulatedDrive, list[SimulatedModbusServer]]
 def test_modbus_vfd_cart_after_an_outage(modbus_peer, cart_enabled: bool) -> None:
     sim_drive, servers = modbus_peer
     port = servers[0].port
-    link = {"port": port, "timeout_s": 0.1, "reconnect_max_s": 0.2}
+    # A stopped server is noticed by its closed connection, not by the timeout: the timeout is
+    # generous for the first answers on a loaded machine.
+    link = {"port": port, "timeout_s": 0.5, "reconnect_max_s": 0.2}
     host = CartHost(ModbusVfdCart, config={"traction": {"name": "vfd", "link": link}})
     host.start()
     try:

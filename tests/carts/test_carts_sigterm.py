@@ -1,6 +1,6 @@
 """SIGTERM to ``ladder run`` on a cart whose simulated drives run in another process.
 
-The simulated drives and BMS run in a process of their own (``python -m carts.bench peers
+The simulated drives and BMS run in a process of their own (``python -m bench peers
 --trace``), which prints an ``event`` line, stamped with the system-wide monotonic clock, each
 time a drive's enable state or command changes (the Modbus VFD at the write that changed it, the
 CiA 402 drives within 2 ms). The test sends SIGTERM once the cart drives, and checks from those
@@ -22,10 +22,12 @@ from pathlib import Path
 
 import pytest
 
-from drivers.testing import NetworkNamespace, multicast_bus_settings, start_ready_process
 from ladder import CartHost
 from ladder.configfile import read_toml
 from ladder.plugins import load_cart_class
+from tests.support import NetworkNamespace, multicast_bus_settings, start_ready_process
+
+pytestmark = pytest.mark.timing  # how soon after SIGTERM the drives are zeroed and the process ends
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "carts" / "configs"
@@ -89,7 +91,7 @@ def sigterm_when_moving(cart: subprocess.Popen[str], moving: Callable[[], object
 def test_sigterm_commands_the_drive_to_zero_and_disables_it_before_exit(tmp_path: Path):
     bench_config = CONFIGS / "modbus_vfd.bench.toml"
     peers = start_ready_process(
-        [sys.executable, "-m", "carts.bench", "peers", "--config", str(bench_config), "--trace"],
+        [sys.executable, "-m", "bench", "peers", "--config", str(bench_config), "--trace"],
         cwd=REPO, name="simulated VFD",
     )
     try:
@@ -123,7 +125,7 @@ def test_sigterm_zeroes_and_disables_both_canopen_drives_before_exit(
     config = tmp_path / "cart.toml"
     config.write_text(bench_config.replace(simulator_bus, f"bus = {bus_table}").replace(cart_bus, f"bus = {bus_table}"))
     peers = network_namespace.start_ready_process(
-        [sys.executable, "-m", "carts.bench", "peers", "--config", str(config), "--trace"],
+        [sys.executable, "-m", "bench", "peers", "--config", str(config), "--trace"],
         cwd=REPO, name="simulated CiA 402 drives", timeout=20,
     )
     try:
@@ -146,7 +148,7 @@ def start_vfd_peers(tmp_path: Path):
     """The simulated VFD and BMS in a process of their own; (peers, cart config path)."""
     bench_config = CONFIGS / "modbus_vfd.bench.toml"
     peers = start_ready_process(
-        [sys.executable, "-m", "carts.bench", "peers", "--config", str(bench_config), "--trace"],
+        [sys.executable, "-m", "bench", "peers", "--config", str(bench_config), "--trace"],
         cwd=REPO, name="simulated VFD",
     )
     port = int(re.search(r'"port": (\d+)', peers.wait_for_line("ready", 20)).group(1))

@@ -9,10 +9,10 @@ import time
 import aiohttp
 import pytest
 
-from drivers.testing import time_factor
 from ladder.dashboard import TOKEN_HEADER, DashboardError, start_dashboard
 from ladder.dashboard.server import BODY_TIMEOUT_S, IDLE_TIMEOUT_S, MAX_PAGES
 from ladder.testing import SteppedHost
+from tests.support import time_factor
 
 EVIL = "http://evil.example"
 

@@ -10,11 +10,10 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from ladder import CartHost
 from ladder.dashboard import start_dashboard
-from ladder.stats import HISTOGRAM_BOUNDS_S, LoopState
 from ladder.dashboard.metrics import ToastCounter
+from ladder.stats import HISTOGRAM_BOUNDS_S, LoopState
 from ladder.testing import SteppedHost
 from ladder.toasts import Toasts
-
 
 
 def scrape(http, url: str) -> dict[str, dict]:

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 HOW_TO_GET_PROMETHEUS = (
     "run `tools/peer-tools prometheus` (Debian's prometheus package, unpacked into "

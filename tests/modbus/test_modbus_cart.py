@@ -7,12 +7,12 @@ import threading
 from typing import Any
 
 import pytest
-from ladder import CartDefinition, CartHost, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
 from drivers.base import DriveState
 from drivers.modbus.battery import ModbusBattery, ModbusBatterySettings
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.sim import SimulatedBattery, SimulatedDrive, SimulatedModbusServer
+from ladder import CartDefinition, CartHost, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
 
 class ModbusTestCart(CartDefinition):

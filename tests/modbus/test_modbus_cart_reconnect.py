@@ -14,10 +14,12 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from ladder import CartDefinition, CartHost, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
 from drivers.base import DriveState, WantedState
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
+from ladder import CartDefinition, CartHost, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
+
+pytestmark = pytest.mark.timing  # tick counts, lateness and tick durations across an outage
 
 INTERVAL_MS = 20
 TIMEOUT_S = 0.1  # each Modbus transaction's timeout

@@ -109,7 +109,8 @@ def test_every_tick_of_every_loop_is_in_the_recording_with_the_lateness_the_loop
 def test_fields_are_sampled_at_the_loop_rate_and_show_the_bench_script(recorded: Recorded):
     samples = recorded.messages["/ladder/fields"]
     ran_s = recorded.run.summary["ran_s"]
-    assert 50 * ran_s * 0.75 <= len(samples) <= 50 * ran_s + 3
+    control_running_s = recorded.run.summary["loops"]["Control"]["running_s"]  # a sample a tick
+    assert 50 * ran_s * 0.75 <= len(samples) <= 50 * control_running_s + 3
     assert set(samples[0][1]) == set(recorded.run.summary["fields"])
     events = [(time, event) for time, event in recorded.messages["/ladder/events"]]
     kinds = [event["kind"] for _, event in events]

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from drivers.testing import start_ready_process
 from ladder.recording import existing_parts
 from ladder.recording.reader import read_recording
 from ladder.scenario import run_scenario
+from tests.support import start_ready_process
 
 from .ladder_runs import CONFIGS, REPO, mcap_messages, run_ladder
 
@@ -87,7 +87,7 @@ def test_ladder_bench_scenario_records_each_scenario(tmp_path: Path):
 def test_ladder_run_records_a_modbus_cart_with_no_can_log(tmp_path: Path):
     bench_config = CONFIGS / "modbus_vfd.bench.toml"
     peers = start_ready_process(
-        [sys.executable, "-m", "carts.bench", "peers", "--config", str(bench_config)],
+        [sys.executable, "-m", "bench", "peers", "--config", str(bench_config)],
         cwd=REPO, name="simulated VFD",
     )
     try:

@@ -9,8 +9,8 @@ import pytest
 
 from drivers.serial.drive import SerialDrive, SerialDriveSettings
 from drivers.serial.ptypair import PtyPair
-from drivers.testing import DriveTickLoop, check_ticks_never_wait
 from drivers.serial.sim import SimulatedSerialDrive
+from drivers.testing import DriveTickLoop, check_ticks_never_wait
 
 
 @pytest.fixture

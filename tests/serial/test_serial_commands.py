@@ -9,8 +9,8 @@ import pytest
 
 from drivers.base import DriveState
 from drivers.serial.drive import SerialDrive, SerialDriveSettings
-from drivers.serial.ptypair import PtyPair
 from drivers.serial.protocol import AXIS_CLOSED_LOOP, AXIS_IDLE
+from drivers.serial.ptypair import PtyPair
 from drivers.serial.sim import SimulatedSerialDrive
 
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import pytest
-
 import logging
 import math
+
+import pytest
 
 from drivers.base import DriveNotFoundError, DriveState, WantedState
 from drivers.config import ConfigError

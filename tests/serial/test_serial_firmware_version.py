@@ -17,7 +17,7 @@ from drivers.base import DriveNotFoundError, DriveState
 from drivers.serial.drive import FirmwareNotSupportedError, SerialDrive, SerialDriveSettings
 from drivers.serial.ptypair import PtyPair
 from drivers.serial.sim import SimulatedSerialDrive, build_parser, main
-from drivers.testing import PYTHON, start_ready_process
+from tests.support import PYTHON, start_ready_process
 
 pytestmark = pytest.mark.timeout(60)
 
