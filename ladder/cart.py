@@ -61,8 +61,6 @@ def discover_loops(cart_class: type) -> list[tuple[type[LadderLogic[Any]], LoopP
 
     Raises :class:`DeclarationError` naming the cart, the loop and what is wrong.
     """
-    from ladder.logic import LadderLogic
-
     if not isinstance(cart_class, type) or not issubclass(cart_class, CartDefinition):
         raise DeclarationError(f"{cart_class!r} is not a CartDefinition subclass")
     found: dict[str, type[LadderLogic[Any]]] = {}

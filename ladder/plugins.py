@@ -81,7 +81,8 @@ def load_cart_class(target: str) -> type[CartDefinition]:
         raise PluginError(f"cart {target!r}: cannot import {module_name!r}: {error}") from error
     except LadderError as error:
         raise PluginError(f"cart {target!r}: {error}") from error
-    except (Exception, SystemExit) as error:  # a sys.exit() at import is the plugin's error too
+    except (Exception, SystemExit, KeyboardInterrupt) as error:  # a sys.exit() or an interrupt raised
+        # at import is the plugin's error too (a real Ctrl-C during an import says so the same way)
         raise PluginError(
             f"cart {target!r}: importing {module_name!r} raised {type(error).__name__}: {error}"
         ) from error
@@ -142,7 +143,7 @@ def load_registered(group: str, name: str, what: str) -> Any:
         raise PluginError(f"{what}: no {name!r} registered in entry point group {group!r} (registered: {known})")
     try:
         return entry.load()
-    except (Exception, SystemExit) as error:
+    except (Exception, SystemExit, KeyboardInterrupt) as error:
         raise PluginError(f"{what}: loading {entry.value!r} raised {type(error).__name__}: {error}") from error
 
 

@@ -19,7 +19,8 @@ from ladder.scenario.model import (
     Step,
     load_scenario,
 )
-from ladder.scenario.runner import ScenarioResult, StepReport, run_scenario
+from ladder.scenario.results import ScenarioResult, StepReport
+from ladder.scenario.runner import run_scenario
 from ladder.scenario.timeline import FaultSpan, Timeline, TimelineEvent, TimelineSampler, TimelineToast
 
 __all__ = [

@@ -12,7 +12,7 @@ import xml.etree.ElementTree as ElementTree
 from collections.abc import Sequence
 from pathlib import Path
 
-from ladder.scenario.runner import ScenarioResult
+from ladder.scenario.results import ScenarioResult
 
 
 def junit_tree(results: Sequence[ScenarioResult]) -> ElementTree.ElementTree:
@@ -34,8 +34,21 @@ def junit_tree(results: Sequence[ScenarioResult]) -> ElementTree.ElementTree:
             ElementTree.SubElement(case, "error", message=result.error, type="ScenarioRunError").text = result.error
             counts["tests"] += 1
             counts["errors"] += 1
+        if result.interrupted:
+            case = ElementTree.SubElement(suite, "testcase", classname=classname, name="run", time=f"{result.wall_s:.3f}")
+            message = "interrupted: the run was stopped before its end (what ran is judged)"
+            ElementTree.SubElement(case, "failure", message=message, type="Interrupted").text = message
+            counts["tests"] += 1
+            counts["failures"] += 1
         for report in result.steps:
-            if report.errors:
+            if report.ran_at_s is None:
+                case = ElementTree.SubElement(suite, "testcase", classname=classname,
+                                              name=f"step {report.step.number}: {report.step.describe_actions()}")
+                message = report.describe().splitlines()[0]
+                ElementTree.SubElement(case, "failure", message=message, type="StepNotRun").text = message
+                counts["tests"] += 1
+                counts["failures"] += 1
+            elif report.errors:
                 case = ElementTree.SubElement(suite, "testcase", classname=classname,
                                               name=f"step {report.step.number}: {report.step.describe_actions()}")
                 text = "\n".join(report.errors)

@@ -65,6 +65,11 @@ from ladder.fields import FieldKind, fields_of, short_repr
 #: Suffix of the files the pytest plugin collects.
 SCENARIO_SUFFIX = ".scenario.toml"
 DEFAULT_SAMPLE_MS = 20.0
+#: Bounds a scenario file is read within (a longer run, more steps or a bigger file is a mistake).
+MAX_DURATION_S = 24 * 3600.0
+MIN_SAMPLE_MS, MAX_SAMPLE_MS = 1.0, 10_000.0
+MAX_STEPS = 10_000
+MAX_SCENARIO_BYTES = 1024 * 1024
 SCENARIO_KEYS = ("name", "cart", "config", "duration_s", "seed", "plot", "sample_ms", "description")
 STEP_KEYS = ("at_s", "name", "set", "fault", "expect")
 FAULT_KEYS = ("simulator", "device", "kind", "for_s")
@@ -250,7 +255,7 @@ class Scenario:
     randomised: bool = False  # some value was drawn with the seed
     # Resolved while loading, used by the runner:
     cart_class: type | None = None
-    run: Any = None  # ladder.cli.CartRun
+    run: Any = None  # ladder.session.CartRun
     bench_settings: Any = None
     vocabulary: Any = None
 
@@ -297,9 +302,15 @@ class _Reader:
                                  f"unknown key (known: {', '.join(allowed)})")
 
     def number(self, value: Any, where: str, minimum: float | None = 0.0, positive: bool = False,
-               drawable: bool = False) -> float:
+               drawable: bool = False, maximum: float | None = None) -> float:
+        """A finite number within the bounds; a drawn one (``between``, ``choice``) is checked
+        as drawn, and its error says it was drawn."""
         if drawable and isinstance(value, Mapping):
-            return float(self.draw(value, where))
+            drawn = self.draw(value, where)
+            try:
+                return self.number(drawn, where, minimum, positive, maximum=maximum)
+            except ScenarioError as error:
+                raise ScenarioError(f"{error} (drawn from {short_repr(dict(value))})") from None
         if not _is_number(value) or not math.isfinite(float(value)):
             raise self.error(where, f"expected a number, got {short_repr(value)}")
         value = float(value)
@@ -307,14 +318,16 @@ class _Reader:
             raise self.error(where, f"must be above 0, got {value:g}")
         if minimum is not None and value < minimum:
             raise self.error(where, f"must be at least {minimum:g}, got {value:g}")
+        if maximum is not None and value > maximum:
+            raise self.error(where, f"must be at most {maximum:g}, got {value:g}")
         return value
 
     def draw(self, spec: Mapping[str, Any], where: str) -> Any:
         """``{ between = [a, b] }`` (uniform; integers when both ends are) or ``{ choice = [...] }``."""
         if set(spec) == {"between"}:
             bounds = spec["between"]
-            if (not isinstance(bounds, list) or len(bounds) != 2 or not all(_is_number(b) for b in bounds)
-                    or bounds[0] > bounds[1]):
+            if (not isinstance(bounds, list) or len(bounds) != 2
+                    or not all(_is_number(b) and math.isfinite(b) for b in bounds) or bounds[0] > bounds[1]):
                 raise self.error(f"{where}.between", f"expected [low, high] with low <= high, got {short_repr(bounds)}")
             self.drew = True
             if all(isinstance(b, int) for b in bounds):
@@ -342,8 +355,20 @@ def load_scenario(
     Raises :class:`ScenarioError` naming the file, step and key of the first problem.
     """
     path = Path(path)
-    raw = read_toml(str(path))
-    return scenario_from_mapping(raw, path, cart=cart, seed=seed)
+    try:
+        size = path.stat().st_size
+    except OSError:
+        size = 0  # read_toml says what is wrong with the path
+    if size > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{path}: {size} bytes: a scenario file is at most {MAX_SCENARIO_BYTES} bytes")
+    try:
+        raw = read_toml(str(path))
+    except LadderError as error:
+        raise ScenarioError(str(error)) from None
+    try:
+        return scenario_from_mapping(raw, path, cart=cart, seed=seed)
+    except RecursionError:
+        raise ScenarioError(f"{path}: its tables nest too deep to be read") from None
 
 
 def scenario_from_mapping(
@@ -374,8 +399,10 @@ def scenario_from_mapping(
         raise reader.error("scenario.name", f"expected a non-empty string, got {short_repr(name)}")
     if "duration_s" not in head:
         raise reader.error("scenario.duration_s", "missing: how long the run lasts, in seconds")
-    duration_s = reader.number(head["duration_s"], "scenario.duration_s", positive=True)
-    sample_ms = reader.number(head.get("sample_ms", DEFAULT_SAMPLE_MS), "scenario.sample_ms", positive=True)
+    duration_s = reader.number(head["duration_s"], "scenario.duration_s", positive=True,
+                               maximum=MAX_DURATION_S)
+    sample_ms = reader.number(head.get("sample_ms", DEFAULT_SAMPLE_MS), "scenario.sample_ms",
+                              minimum=MIN_SAMPLE_MS, maximum=MAX_SAMPLE_MS)
     description = head.get("description", "")
     if not isinstance(description, str):
         raise reader.error("scenario.description", f"expected a string, got {short_repr(description)}")
@@ -406,6 +433,8 @@ def scenario_from_mapping(
     steps_raw = raw.get("step", [])
     if not isinstance(steps_raw, list):
         raise reader.error("step", f"expected an array of tables ([[step]]), got {short_repr(steps_raw)}")
+    if len(steps_raw) > MAX_STEPS:
+        raise reader.error("step", f"{len(steps_raw)} steps: a scenario has at most {MAX_STEPS}")
     context = _StepContext(reader, cart_class, vocabulary, duration_s)
     steps = [context.step(number, entry) for number, entry in enumerate(steps_raw, start=1)]
     for series in plot:
@@ -421,8 +450,7 @@ def scenario_from_mapping(
 def _resolve_cart(reader: _Reader, target: str | type, config_path: str | None,
                   patch: Mapping[str, Any]) -> tuple[Any, Any, Any]:
     """The cart run (class, config with the patch laid over it) and the bench's vocabulary."""
-    from ladder.cli import CartRun  # the command's own resolution of cart and config
-    from ladder.plugins import BENCH_GROUP, load_registered
+    from ladder.session import CartRun, bench_module, check_bench
 
     try:
         run = CartRun(target, config_path, bench=True,
@@ -432,12 +460,9 @@ def _resolve_cart(reader: _Reader, target: str | type, config_path: str | None,
     if run.bench_table is None:
         raise reader.error("scenario.config", f"{run.source} has no [bench] table: a scenario needs the "
                                               "simulated peers a bench config names")
-    bench_module = load_registered(BENCH_GROUP, "peers", f"{reader.source}: [bench]")
     try:
-        settings = bench_module.read_bench_settings(run.bench_table, run.source)
-        stand_ins = bench_module.expected_values(settings)
-        run.check_config(bench_module.substitute(run.config or {}, stand_ins, run.source))
-        vocabulary = bench_module.BenchVocabulary(settings.simulators, run.config or {})
+        settings = check_bench(run, reader.source)
+        vocabulary = bench_module(run, reader.source).BenchVocabulary(settings.simulators, run.config or {})
     except (ValueError, LadderError) as error:
         raise reader.error("scenario.config", str(error)) from None
     return run, settings, vocabulary
@@ -475,9 +500,10 @@ class _StepContext:
         if "at_s" not in table:
             raise reader.error(f"{where}.at_s", "missing: when the step happens, in seconds after the loops started")
         drawn = isinstance(table["at_s"], Mapping)
-        at_s = reader.number(table["at_s"], f"{where}.at_s", drawable=True)
-        if at_s > self.duration_s:
-            raise reader.error(f"{where}.at_s", f"{at_s:g} s is after the run's end (duration_s {self.duration_s:g})")
+        at_s = reader.number(table["at_s"], f"{where}.at_s", drawable=True, maximum=MAX_DURATION_S)
+        if at_s >= self.duration_s:
+            raise reader.error(f"{where}.at_s", f"{at_s:g} s is not before the run's end (duration_s "
+                                                f"{self.duration_s:g}): the step would not run")
         name = table.get("name", "")
         if not isinstance(name, str):
             raise reader.error(f"{where}.name", f"expected a string, got {short_repr(name)}")
@@ -523,7 +549,8 @@ class _StepContext:
                 arguments[key] = reader.draw(value, f"{where}.{key_text(key)}")
         for_s = None
         if "for_s" in table:
-            for_s = reader.number(table["for_s"], f"{where}.for_s", positive=True, drawable=True)
+            for_s = reader.number(table["for_s"], f"{where}.for_s", positive=True, drawable=True,
+                                  maximum=MAX_DURATION_S)
         try:
             call = self.vocabulary.check_fault(table["simulator"], table.get("device"), table["kind"], arguments,
                                                f"{reader.source}: {where}")
@@ -533,9 +560,9 @@ class _StepContext:
             if call.ends is None:
                 raise reader.error(f"{where}.for_s", f"fault {call.kind} has no end to inject after for_s "
                                                      "(it happens at once)")
-            if at_s + for_s > self.duration_s:
-                raise reader.error(f"{where}.for_s", f"the fault ends at {at_s + for_s:g} s, after the run's end "
-                                                     f"(duration_s {self.duration_s:g})")
+            if at_s + for_s >= self.duration_s:
+                raise reader.error(f"{where}.for_s", f"the fault ends at {at_s + for_s:g} s, not before the run's "
+                                                     f"end (duration_s {self.duration_s:g}): its end would not run")
         return Fault(table["simulator"], call.device, call.kind, call.arguments, for_s, call.ends)
 
     def expectation(self, step: int, number: int, raw: Any, where: str, at_s: float) -> Expectation:
@@ -558,7 +585,7 @@ class _StepContext:
             "no_toast": ("no_toast", "level", "throughout_s", "until_s", "after_s", "name"),
         }[subject]
         reader.only_keys(table, allowed, where)
-        after_s = reader.number(table.get("after_s", 0.0), f"{where}.after_s")
+        after_s = reader.number(table.get("after_s", 0.0), f"{where}.after_s", maximum=MAX_DURATION_S)
         span_s = until_s = None
         timings = [key for key in ("within_s", "throughout_s", "until_s") if key in table]
         if len(timings) > 1:
@@ -566,12 +593,12 @@ class _StepContext:
         if timings:
             key = timings[0]
             if key == "until_s":
-                until_s = reader.number(table[key], f"{where}.until_s")
+                until_s = reader.number(table[key], f"{where}.until_s", maximum=MAX_DURATION_S)
                 if until_s < at_s + after_s:
                     raise reader.error(f"{where}.until_s", f"{until_s:g} s is before the window starts "
                                                            f"({at_s + after_s:g} s)")
             else:
-                span_s = reader.number(table[key], f"{where}.{key}")
+                span_s = reader.number(table[key], f"{where}.{key}", maximum=MAX_DURATION_S)
         mode = "throughout" if timings[:1] in (["throughout_s"], ["until_s"]) or subject == "no_toast" else "within"
         comparisons: tuple[Comparison, ...] = ()
         level = None

@@ -28,7 +28,7 @@ from ladder.fields import FieldKind, fields_of
 
 if TYPE_CHECKING:
     from ladder.scenario.expectations import ExpectationResult
-    from ladder.scenario.runner import ScenarioResult
+    from ladder.scenario.model import Scenario
     from ladder.scenario.timeline import Timeline
 
 PASS_COLOUR = "#2e9e44"
@@ -50,9 +50,8 @@ def _matplotlib() -> Any:
     return pyplot
 
 
-def chosen_series(result: ScenarioResult) -> list[str]:
-    """The series the picture shows (see the module docstring)."""
-    scenario = result.scenario
+def chosen_series(scenario: Scenario) -> list[str]:
+    """The series a scenario's picture shows (see the module docstring)."""
     if scenario.plot:
         series = list(scenario.plot)
     else:
@@ -84,25 +83,6 @@ def panel_of(series: str, samples: list[tuple[float, Any]], units: Mapping[str, 
         return f"devices: {key}" + (" (rpm)" if key.endswith("velocity") else "")
     unit = units.get(series, "")
     return f"cart fields ({unit})" if unit else "cart fields"
-
-
-def plot_result(result: ScenarioResult, path: Path) -> Path:
-    """Draw ``result``'s timeline to ``path`` (a .png file, or a folder for ``<file name>.png``)."""
-    scenario = result.scenario
-    if path.suffix.lower() != ".png":
-        path.mkdir(parents=True, exist_ok=True)
-        path = path / (Path(scenario.source).name.removesuffix(".toml").removesuffix(".scenario") + ".png")
-    verdict = "PASS" if result.passed else f"FAIL at step {', '.join(map(str, result.failed_steps))}"
-    held = sum(item.passed for item in result.expectations)
-    return draw_timeline(
-        result.timeline, path, chosen_series(result),
-        units={field.name: field.unit for field in fields_of(scenario.cart_class)},
-        end_s=scenario.duration_s,
-        title=f"{scenario.name}\n{verdict}: {held}/{len(result.expectations)} expectations held; "
-              f"seed {scenario.seed}",
-        title_colour=PASS_COLOUR if result.passed else FAIL_COLOUR,
-        expectations=result.expectations,
-    )
 
 
 def draw_timeline(

@@ -16,8 +16,9 @@ import pytest
 
 from ladder.configfile import read_toml
 from ladder.errors import LadderError
-from ladder.scenario.model import SCENARIO_SUFFIX, ScenarioError
-from ladder.scenario.runner import RUN_MARGIN_S, ScenarioResult, run_scenario
+from ladder.scenario.model import MAX_DURATION_S, SCENARIO_SUFFIX
+from ladder.scenario.results import ScenarioResult
+from ladder.scenario.runner import RUN_MARGIN_S, run_scenario
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -51,12 +52,13 @@ class ScenarioFile(pytest.File):
         try:
             head = read_toml(str(self.path)).get("scenario", {})
             if isinstance(head, dict):
-                name = head.get("name", name) if isinstance(head.get("name"), str) else name
+                name = head.get("name", name) if isinstance(head.get("name"), str) and head["name"].strip() else name
                 duration = head.get("duration_s")
-                if isinstance(duration, (int, float)) and not isinstance(duration, bool):
+                if (isinstance(duration, (int, float)) and not isinstance(duration, bool)
+                        and 0 < duration <= MAX_DURATION_S):
                     duration_s = float(duration)
-        except LadderError:
-            pass  # reported by the item when it runs: the file is named in the message
+        except (LadderError, RecursionError, ValueError, OSError):
+            pass  # a bad file: its item fails when it runs, with the file named in the message
         item = ScenarioItem.from_parent(self, name=name)
         item.add_marker(pytest.mark.timeout(duration_s + RUN_MARGIN_S))
         yield item
@@ -81,7 +83,7 @@ class ScenarioItem(pytest.Item):
 
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException], style: Any = None) -> str:
         error = excinfo.value
-        if isinstance(error, ScenarioError):
+        if isinstance(error, LadderError):  # a bad scenario file (ScenarioError) or a cart's own error
             return f"bad scenario: {error}"
         if isinstance(error, ScenarioFailed):
             result = error.result

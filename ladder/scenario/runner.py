@@ -13,107 +13,22 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ladder.errors import CartInitError, LadderError
 from ladder.fields import fields_of
 from ladder.host import CartHost
-from ladder.plugins import BENCH_GROUP, load_registered
-from ladder.scenario.expectations import ExpectationResult, judge
+from ladder.scenario.expectations import judge
 from ladder.scenario.model import Scenario, Step, load_scenario
+from ladder.scenario.results import ScenarioResult, StepReport
 from ladder.scenario.timeline import Timeline, TimelineEvent, TimelineSampler
+from ladder.session import bench_config, start_bench_peers, toast_simulator_death
 
 logger = logging.getLogger("ladder.scenario")
 
 #: How long after ``duration_s`` a run may take to start and stop (simulators, init(), stop).
 RUN_MARGIN_S = 60.0
-
-
-@dataclass
-class StepReport:
-    """What one step did: when it ran, what it did, what went wrong."""
-
-    step: Step
-    ran_at_s: float | None = None
-    errors: list[str] = field(default_factory=list)
-
-    def describe(self) -> str:
-        when = f"at {self.ran_at_s:.3f} s" if self.ran_at_s is not None else f"due at {self.step.at_s:g} s, never ran"
-        name = f" ({self.step.name})" if self.step.name else ""
-        actions = self.step.describe_actions() or "expectations only"
-        text = f"step {self.step.number}{name} {when}: {actions}"
-        if self.step.drawn:
-            text += f" [time drawn with seed: {self.step.at_s:g} s]"
-        for error in self.errors:
-            text += f"\n  step {self.step.number} ERROR {error}"
-        return text
-
-
-@dataclass
-class ScenarioResult:
-    """A finished run: every expectation's judgement, each step's report, the timeline."""
-
-    scenario: Scenario
-    timeline: Timeline
-    expectations: list[ExpectationResult] = field(default_factory=list)
-    steps: list[StepReport] = field(default_factory=list)
-    error: str | None = None  # the run itself failed (simulators, init(), an unclean stop)
-    wall_s: float = 0.0
-    plot_path: Path | None = None
-    recording: Any = None  # what ``record=`` wrote (a ladder.recording.RecordingReport)
-
-    @property
-    def seed(self) -> int:
-        return self.scenario.seed
-
-    @property
-    def passed(self) -> bool:
-        return (self.error is None and not any(report.errors for report in self.steps)
-                and all(result.passed for result in self.expectations))
-
-    @property
-    def failures(self) -> list[ExpectationResult]:
-        """The expectations that did not hold."""
-        return [result for result in self.expectations if not result.passed]
-
-    @property
-    def failed_steps(self) -> list[int]:
-        """Numbers of the steps with a failed expectation or an error, in order."""
-        numbers = {result.step for result in self.failures}
-        numbers |= {report.step.number for report in self.steps if report.errors}
-        return sorted(numbers)
-
-    def lines(self) -> list[str]:
-        """The verdict, step by step: what each step did, then each of its expectations."""
-        scenario = self.scenario
-        lines = [f"scenario {scenario.name!r} ({scenario.source}) seed {scenario.seed}, cart "
-                 f"{getattr(scenario.cart_class, '__name__', scenario.cart_target)}, {scenario.duration_s:g} s"]
-        by_step: dict[int, list[ExpectationResult]] = {}
-        for result in self.expectations:
-            by_step.setdefault(result.step, []).append(result)
-        for report in self.steps:
-            lines.append("  " + report.describe().replace("\n", "\n  "))
-            for result in by_step.get(report.step.number, []):
-                lines.append("  " + result.describe())
-        if self.error is not None:
-            lines.append(f"  ERROR {self.error}")
-        verdict = "PASS" if self.passed else "FAIL"
-        counts = f"{sum(r.passed for r in self.expectations)}/{len(self.expectations)} expectations held"
-        failed = f", failed at step {', '.join(map(str, self.failed_steps))}" if self.failed_steps else ""
-        lines.append(f"{verdict} {scenario.name} ({counts}{failed}; seed {scenario.seed}; {self.wall_s:.1f} s)")
-        return lines
-
-    def report(self) -> str:
-        return "\n".join(self.lines())
-
-    def write_plot(self, path: str | Path) -> Path:
-        """Draw the timeline picture (PNG) to ``path`` (see :mod:`ladder.scenario.plot`)."""
-        from ladder.scenario.plot import plot_result
-
-        self.plot_path = plot_result(self, Path(path))
-        return self.plot_path
 
 
 class _StepRunner:
@@ -192,12 +107,15 @@ def run_scenario(
     seed: int | None = None,
     plot: str | Path | None = None,
     record: Any = None,
+    stop: threading.Event | None = None,
 ) -> ScenarioResult:
     """Run a scenario (a file, or one :func:`~ladder.scenario.load_scenario` read) to its end
     and judge it; ``cart`` runs another cart than the file names, ``seed`` replays a seed,
     ``plot`` writes the timeline picture there (a PNG file, or a folder for ``<name>.png``),
     ``record`` records the run (a ``FILE.mcap`` path or ``ladder.recording.RecordingSettings``:
     fields, ticks, toasts, diagnostics, the steps and faults as events, the devices' samples).
+    ``stop``, once set, ends the run early (as ``ladder run`` stops: the stop budget, shutdown()):
+    the result is judged on what ran, marked ``interrupted``, and does not pass.
 
     A bad scenario file raises :class:`~ladder.scenario.ScenarioError`; everything that goes
     wrong while it runs is in the result (``passed``, ``failures``, ``error``).
@@ -208,7 +126,7 @@ def run_scenario(
         if scenario.path is None:
             raise LadderError("cart= and seed= need a scenario read from a file (load_scenario(path, ...))")
         scenario = load_scenario(scenario.path, cart=cart, seed=seed)
-    result = _run(scenario, record)
+    result = _run(scenario, record, stop or threading.Event())
     if plot is not None:
         result.write_plot(plot)
     return result
@@ -228,16 +146,15 @@ def _start_recording(record: Any, scenario: Scenario, host: CartHost, timeline: 
     return recording.start()
 
 
-def _run(scenario: Scenario, record: Any = None) -> ScenarioResult:
+def _run(scenario: Scenario, record: Any, stop: threading.Event) -> ScenarioResult:
     began = time.monotonic()
     run = scenario.run
     timeline = Timeline(duration_s=scenario.duration_s)
     reports = {step.number: StepReport(step) for step in scenario.steps}
     result = ScenarioResult(scenario, timeline, steps=list(reports.values()))
-    bench_module = load_registered(BENCH_GROUP, "peers", f"{scenario.source}: [bench]")
     logger.info("scenario %s: seed %d", scenario.name, scenario.seed)
     try:
-        peers, _ = bench_module.start_bench(run.bench_table, run.config or {}, run.source)
+        peers, _ = start_bench_peers(run)
     except Exception as error:  # noqa: BLE001 - a bus or pty that cannot be had: the run fails, saying why
         result.error = f"the bench simulators could not start: {error}"
         result.wall_s = time.monotonic() - began
@@ -245,9 +162,8 @@ def _run(scenario: Scenario, record: Any = None) -> ScenarioResult:
     host: CartHost | None = None
     recording = None
     try:
-        config = peers.substitute(run.config or {})
-        run.check_config(config)
-        host = CartHost(run.cart_class, config)
+        host = CartHost(run.cart_class, bench_config(run, peers))
+        toast_simulator_death(peers, host)
         if record is not None:
             recording = _start_recording(record, scenario, host, timeline)
         wall_offset = time.time() - time.monotonic()
@@ -260,7 +176,7 @@ def _run(scenario: Scenario, record: Any = None) -> ScenarioResult:
             return result
         origins = [runner.origin_ns for runner in host.runners]
         timeline.origin = min(origins) / 1e9 if origins else time.monotonic()
-        _run_started(scenario, host, peers, timeline, reports, recording)
+        result.interrupted = _run_started(scenario, host, peers, timeline, reports, stop, recording)
         if host.stop_faults:
             result.error = "the stop was not clean: " + "; ".join(host.stop_faults)
     except LadderError as error:
@@ -272,6 +188,8 @@ def _run(scenario: Scenario, record: Any = None) -> ScenarioResult:
                 result.error = "the stop was not clean: " + "; ".join(host.stop_faults)
         if recording is not None:
             result.recording = recording.stop()
+        if peers.failure is not None and result.error is None:
+            result.error = f"the bench did not run what it was asked: {peers.failure}"
         peers.stop()
         result.wall_s = time.monotonic() - began
     result.expectations = [judge(expectation, timeline) for expectation in scenario.expectations]
@@ -279,8 +197,9 @@ def _run(scenario: Scenario, record: Any = None) -> ScenarioResult:
 
 
 def _run_started(scenario: Scenario, host: CartHost, peers: Any, timeline: Timeline,
-                 reports: dict[int, StepReport], recording: Any = None) -> None:
-    """With the loops running: sample, run the steps, wait out ``duration_s``, keep the statistics."""
+                 reports: dict[int, StepReport], stop: threading.Event, recording: Any = None) -> bool:
+    """With the loops running: sample, run the steps, wait out ``duration_s`` (or until ``stop``),
+    keep the statistics. True when ``stop`` ended it early."""
     names = [f.name for f in fields_of(host.cart_class)]
     cart = host.cart
 
@@ -300,9 +219,7 @@ def _run_started(scenario: Scenario, host: CartHost, peers: Any, timeline: Timel
     steps = _StepRunner(scenario, host, peers, timeline, reports)
     steps.thread.start()
     try:
-        end = timeline.origin + scenario.duration_s
-        while (remaining := end - time.monotonic()) > 0:
-            time.sleep(min(remaining, 0.1))  # waiting out the run's fixed length
+        interrupted = stop.wait(max(0.0, timeline.origin + scenario.duration_s - time.monotonic()))
     finally:
         steps.stop_event.set()
         steps.thread.join(5.0)
@@ -312,3 +229,4 @@ def _run_started(scenario: Scenario, host: CartHost, peers: Any, timeline: Timel
             peers.start_sampling(0.0)
         except Exception:  # noqa: BLE001 - the child may be gone already; it is stopped next
             pass
+    return interrupted

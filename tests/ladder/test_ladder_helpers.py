@@ -5,7 +5,6 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-
 from ladder import CartDefinition, LadderLogic, use_ladder_logic
 from ladder.testing import SteppedHost
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from carts.bench import read_bench_settings, start_bench
+from bench import read_bench_settings, start_bench
 from drivers.base import DriverError
 from ladder.configfile import read_toml
 

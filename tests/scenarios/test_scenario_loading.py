@@ -4,10 +4,9 @@ names the file, the step and the key (and lists what there is); seeds decide the
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
-
-from pathlib import Path
 
 from ladder.scenario import ScenarioError, StepReport, load_scenario
 
@@ -119,7 +118,7 @@ def test_expectations_are_checked(write_scenario):
 
 
 def test_a_fault_end_or_a_step_after_the_run_is_refused(write_scenario):
-    assert "step 1.fault.for_s: the fault ends at 6 s, after the run's end" in refused(write_scenario, """
+    assert "step 1.fault.for_s: the fault ends at 6 s, not before the run's end" in refused(write_scenario, """
         [[step]]
         at_s = 4
         fault = { simulator = "can", device = "left", kind = "heartbeat_stop", for_s = 2 }
@@ -129,7 +128,7 @@ def test_a_fault_end_or_a_step_after_the_run_is_refused(write_scenario):
         at_s = 1
         fault = { simulator = "can", device = "left", kind = "emcy", code = 0x4210, for_s = 1 }
     """)
-    assert "step 1.at_s: 7 s is after the run's end" in refused(write_scenario, """
+    assert "step 1.at_s: 7 s is not before the run's end" in refused(write_scenario, """
         [[step]]
         at_s = 7
         set = { enabled = false }
