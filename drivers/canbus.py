@@ -11,11 +11,8 @@ kernel, the channel, the link being up, the interface's driver) and how to fix i
 
 :func:`observe_opened_buses` lets a CAN log (``drivers.canlog``) learn of every bus opened here.
 
-A ``virtual`` bus exists inside one process. :class:`CanBusHub` carries one to other processes
-on this machine with neither root nor kernel CAN: a python-can-remote server on a loopback
-address, each client (``interface = "remote"``, ``channel = "ws://127.0.0.1:PORT/"``) being one
-more bus object on the virtual channel, so every client and every bus of the serving process on
-that channel sees the others' frames.
+A ``virtual`` bus exists inside one process; :mod:`drivers.canhub` carries one to this user's
+other processes on the machine, with neither root nor kernel CAN (the interface ``ladder_hub``).
 """
 
 from __future__ import annotations
@@ -23,13 +20,12 @@ from __future__ import annotations
 import dataclasses
 import errno
 import fcntl
-import ipaddress
 import logging
 import socket
 import struct
 import threading
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -267,81 +263,8 @@ def observe_opened_buses(observer: BusObserver) -> Callable[[], None]:
     return end
 
 
-class CanBusHub:
-    """A ``virtual`` channel of this process served to other processes on this machine.
-
-    Every client (:attr:`client_settings`, python-can's ``remote`` interface) is one more bus
-    object on the channel: it sees every frame sent on the channel in this process and by the
-    other clients, and the buses of this process see its frames. The server listens on a
-    loopback address only (it has no authentication). ``port`` 0 takes a free port.
-    """
-
-    def __init__(self, channel: str, host: str = "127.0.0.1", port: int = 0) -> None:
-        try:
-            loopback = ipaddress.ip_address(host).is_loopback
-        except ValueError:
-            loopback = False
-        if not loopback:
-            raise ValueError(f"a CAN bus hub listens on a loopback address only, got host {host!r}")
-        self.channel = channel
-        self.host = host
-        self.port = port
-        self._server: Any = None
-        self._thread: threading.Thread | None = None
-
-    @property
-    def client_settings(self) -> CanBusSettings:
-        """The settings another process opens the channel with (once :meth:`start` returned)."""
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return CanBusSettings(interface="remote", channel=f"ws://{host}:{self.port}/")
-
-    def start(self) -> CanBusHub:
-        """Listen (the port is known when this returns) and serve clients on a thread."""
-        try:
-            from can_remote.server import RemoteServer
-        except ImportError as error:
-            raise CanBusError(
-                CanBusSettings(interface="virtual", channel=self.channel),
-                f"serving it to other processes needs python-can-remote ({error})",
-            ) from error
-        # ignore_config: the clients' buses are made from these settings alone, as open_can_bus does.
-        self._server = RemoteServer(
-            host=self.host, port=self.port, interface="virtual", channel=self.channel, ignore_config=True
-        )
-        self.port = self._server.server_address[1]
-        self._thread = threading.Thread(
-            target=self._server.serve_forever, kwargs={"poll_interval": 0.2}, name="can-hub", daemon=True
-        )
-        self._thread.start()
-        logger.info("serving virtual CAN channel %r on %s", self.channel, self.client_settings.channel)
-        return self
-
-    def stop(self) -> None:
-        """Stop listening and close every client's connection; idempotent."""
-        server, self._server = self._server, None
-        if server is None:
-            return
-        server.shutdown()
-        for client in list(server.clients):
-            try:
-                client.close()  # a websocket close: the client's bus ends its connection
-            except OSError:
-                pass
-        server.server_close()
-        if self._thread is not None:
-            self._thread.join(1.0)
-            self._thread = None
-
-    def __enter__(self) -> CanBusHub:
-        return self.start()
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.stop()
-
-
 __all__ = [
     "CanBusError",
-    "CanBusHub",
     "CanBusSettings",
     "kernel_has_socketcan",
     "network_interface_is_up",

@@ -29,7 +29,7 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ from typing import Any
 import can
 
 from drivers.canbus import CanBusSettings, observe_opened_buses
+from drivers.canhub import INTERFACE as HUB_INTERFACE
 
 logger = logging.getLogger("ladder.drivers.canlog")
 
@@ -48,8 +49,23 @@ _RECEIVE_WAIT_S = 0.2
 
 
 def _file_label(channel: Any) -> str:
-    """A channel as a part of a file name: ``can0``, ``diff-drive-bench``, ``ws_127.0.0.1_5000``."""
+    """A channel as a part of a file name: ``can0``, ``diff-drive-bench``."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", str(channel)).strip("._") or "can"
+
+
+#: The log formats made of lines (a write cut short leaves a torn last line to cut away).
+_TEXT_FORMATS = (".log", ".asc")
+
+
+def _cut_to_whole_lines(path: Path) -> None:
+    """Cut ``path`` back to its last complete line (a full disk tore the one after it)."""
+    with open(path, "rb+") as file:
+        data = file.read()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            file.truncate(end)
+            logger.warning("CAN log %s: its last line was torn (the disk filled?): cut back to the line before",
+                           path)
 
 
 class _RotatingCanLog:
@@ -87,22 +103,30 @@ class _RotatingCanLog:
             self.files.retire_current()
             self._open_part()
 
-    def close(self) -> int:
-        """Close the last part; returns the bytes of every part written."""
-        if self._writer is None:
-            return self.finished_bytes
-        self._writer.stop()
-        self._writer = None
+    def close(self, after_error: bool = False) -> int:
+        """Close the last part; returns the bytes of every part written. ``after_error``: a write
+        failed (a full disk), so a text log is cut back to its last whole line."""
         current = self.files.current
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            try:
+                writer.stop()
+            except OSError:
+                if not after_error:
+                    raise
+        if after_error and current.suffix in _TEXT_FORMATS and current.is_file():
+            _cut_to_whole_lines(current)
         return self.finished_bytes + (current.stat().st_size if current.exists() else 0)
 
 
 class _Tap:
     """A listening bus on one channel and the thread that writes what it hears."""
 
-    def __init__(self, settings: CanBusSettings, log: _RotatingCanLog) -> None:
+    def __init__(self, settings: CanBusSettings, log: _RotatingCanLog,
+                 on_problem: Callable[[str], None] | None = None) -> None:
         self.settings = settings
         self.log = log
+        self.on_problem = on_problem
         self.frames = 0
         self.cpu_s = 0.0
         self.bytes = 0
@@ -153,9 +177,11 @@ class _Tap:
         except Exception as error:  # noqa: BLE001 - the log ends; the cart's own bus is not touched
             self.error = f"{type(error).__name__}: {error}"
             logger.error("CAN log of %s stopped: %s", self.description, self.error)
+            if self.on_problem is not None:
+                self.on_problem(f"CAN log of {self.description} stopped: {self.error}")
         finally:
             try:
-                self.bytes = self.log.close()
+                self.bytes = self.log.close(after_error=self.error is not None)
             except Exception as error:  # noqa: BLE001 - reported with the others
                 self.error = self.error or f"closing the log: {type(error).__name__}: {error}"
                 logger.error("CAN log of %s: closing the log failed: %s", self.description, error)
@@ -210,7 +236,8 @@ class CanLogRecorder:
             if key in self._taps or self._end_observing is None:
                 return
             path = self._path_for(settings)
-            tap = _Tap(settings, _RotatingCanLog(self.request.part_files(path)))
+            tap = _Tap(settings, _RotatingCanLog(self.request.part_files(path)),
+                       getattr(self.request, "on_problem", None))
             self._taps[key] = tap
         try:
             tap.start()
@@ -223,7 +250,9 @@ class CanLogRecorder:
         logger.info("recording: CAN frames of %s to %s", tap.description, path)
 
     def _path_for(self, settings: CanBusSettings) -> Path:
-        label = _file_label(settings.channel)
+        # A CAN hub's socket is named after the channel it carries, in a directory new each run.
+        channel = Path(str(settings.channel)).stem if settings.interface == HUB_INTERFACE else settings.channel
+        label = _file_label(channel)
         suffix = FORMATS[self.format]
         taken = {tap.log.files.path for tap in self._taps.values()}
         path = self.request.stream_path(f".{label}{suffix}")

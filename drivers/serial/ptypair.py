@@ -39,12 +39,14 @@ class PtyPair:
         self._process = subprocess.Popen(
             [
                 socat,
-                f"pty,raw,echo=0,link={self.driver_end}",
-                f"pty,raw,echo=0,link={self.device_end}",
+                # perm=0600: the pair is this user's alone (a pty may default to group tty, 0620)
+                f"pty,raw,echo=0,perm=0600,link={self.driver_end}",
+                f"pty,raw,echo=0,perm=0600,link={self.device_end}",
             ],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
+            start_new_session=True,  # a Ctrl-C at the terminal does not take the ports away first
         )
         deadline = time.monotonic() + timeout_s
         while not (os.path.exists(self.driver_end) and os.path.exists(self.device_end)):
