@@ -391,7 +391,8 @@ class NodeSupervisor:
         watch = self.watch
         last = watch.last_heartbeat
         if (  # the healthy case in one test; _loss_reason tells the rest apart
-            watch.bootups == self._bootups
+            self.network.receive_failure is None
+            and watch.bootups == self._bootups
             and watch.left_operational == self._left_operational
             and watch.nmt_state == NMT_OPERATIONAL_STATE
             and (self.timeout_s is None or (last is not None and now - last <= self.timeout_s))
@@ -423,6 +424,9 @@ class NodeSupervisor:
 
     def _loss_reason(self, now: float) -> str | None:
         watch = self.watch
+        failure = self.network.receive_failure
+        if failure is not None:
+            return f"the bus stopped receiving ({failure})"
         if watch.bootups != self._bootups:
             return "it sent a boot-up (it restarted)"
         if watch.left_operational != self._left_operational:
@@ -536,6 +540,60 @@ def _guarded(callback: Any, what: str) -> Any:
     return guarded
 
 
+class _HeartbeatProducer:
+    """The controller's heartbeat (state OPERATIONAL) every period, to absolute deadlines.
+
+    Sent through :meth:`CanOpenNetwork.send`, so a failing bus (a hub that died, a link down)
+    costs a counted send error, never the producer's thread: the heartbeat comes back with the
+    bus. (python-can's own periodic task ends its thread on the first failed send, or logs a
+    traceback each period when told to go on.)
+    """
+
+    def __init__(self, network: CanOpenNetwork, can_id: int, period_s: float) -> None:
+        self.network = network
+        self.can_id = can_id
+        self.period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"canopen-heartbeat-0x{can_id:03X}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        frame = bytes([NMT_OPERATIONAL_STATE])
+        due = time.monotonic()
+        while not self._stop.wait(max(0.0, due + self.period_s - time.monotonic())):
+            # the producer's own timing (the first heartbeat a period after the boot-up); stop()
+            # ends the wait
+            self.network.send(self.can_id, frame)
+            due += self.period_s
+            if due < time.monotonic() - self.period_s:  # a stall: on from now, not a burst
+                due = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(1.0)
+
+
+class _ReceiveFailure(can.Listener):
+    """Takes the receive errors of a network's bus (python-can calls ``on_error``), so the
+    notifier's thread lives on and the network knows its bus is gone."""
+
+    def __init__(self, network: CanOpenNetwork) -> None:
+        self.network = network
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def stop(self) -> None:  # abstract in python-can < 4.5's Listener
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        if self.network.receive_failure is None:
+            self.network.receive_failure = str(exc) or type(exc).__name__
+            logger.error("CAN bus %s stopped receiving: %s (every node on it is lost)",
+                         self.network.description, self.network.receive_failure)
+
+
 class CanOpenNetwork:
     """The controller's side of one CAN network, shared by the drivers on it."""
 
@@ -553,6 +611,9 @@ class CanOpenNetwork:
         self.frames_sent = 0
         self.syncs_sent = 0
         self.last_send_error: str | None = None
+        #: Why the bus stopped receiving (its transport went away), None while it receives: every
+        #: node on it is lost from then on.
+        self.receive_failure: str | None = None
         self._send_failures = FaultEpisode(logger, f"CAN bus {self.description}", "sends failing")
         # time.monotonic() just before each of the last SYNC_HISTORY SYNCs that went out.
         self._sync_times = [0.0] * SYNC_HISTORY
@@ -578,15 +639,15 @@ class CanOpenNetwork:
             bus = open_can_bus(self.settings.bus)  # CanBusError (a DriverError) says why not
         network = canopen.Network(bus)
         network.connect()
+        # A bus whose receive fails (a hub's process that died) would otherwise end the notifier's
+        # thread with a traceback; told here, the nodes on it are lost at their next check.
+        network.notifier.add_listener(_ReceiveFailure(self))
         self.network = network
         if self.settings.controller_heartbeat_ms:
             # A heartbeat producer's first frame is its boot-up (CiA 301), the NMT master's too.
             self.send(0x700 + self.settings.controller_node_id, b"\x00")
-            self._controller_heartbeat = network.send_periodic(
-                0x700 + self.settings.controller_node_id,
-                bytes([NMT_OPERATIONAL_STATE]),
-                self.settings.controller_heartbeat_ms / 1000.0,
-            )
+            self._controller_heartbeat = _HeartbeatProducer(
+                self, 0x700 + self.settings.controller_node_id, self.settings.controller_heartbeat_ms / 1000.0)
         logger.info("CANopen network %s open", self.description)
 
     def close(self) -> None:
@@ -822,7 +883,7 @@ class CanOpenNetwork:
         """Bus-level counters: frames and SYNCs sent, send errors, receive thread health."""
         network = self.network
         notifier = network.notifier if network is not None else None
-        receiving = notifier is not None and notifier.exception is None
+        receiving = notifier is not None and notifier.exception is None and self.receive_failure is None
         with self._lock:
             supervisors = list(self._supervisors.values())
         return {
@@ -833,6 +894,7 @@ class CanOpenNetwork:
             "syncs_sent": self.syncs_sent,
             "send_errors": self.send_errors,
             "last_send_error": self.last_send_error,
+            "receive_failure": self.receive_failure,
             "nodes": {
                 supervisor.node_id: (
                     f"lost: {supervisor.reason}" if supervisor.lost
