@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import codecs
+import collections
 import json
 import logging
 import math
@@ -71,6 +72,9 @@ BODY_TIMEOUT_S = 10.0
 MAX_BODY_BYTES = 64 * 1024
 #: Live pages (WebSocket streams) served at once; more are refused with 503.
 MAX_PAGES = 32
+#: Writes (and token checks) a connection, a token and all refused requests together may make a
+#: second; past it the answer is 429. Refused writes count too, so guessing tokens is as slow.
+WRITES_PER_SECOND = 50
 _WRITE_SHAPE = '{"value": 1.5}'
 #: Where index.html receives the host's current state.
 _STATE_MARK = b'<script id="initial-state" type="application/json"></script>'
@@ -187,6 +191,7 @@ class DashboardServer:
         self._pages: set[_Page] = set()
         self._pages_connecting = 0
         self._refusals_logged: set[str] = set()
+        self._write_rate = RateLimit(WRITES_PER_SECOND)
         self._registry = make_registry(
             HostCollector(host, self.toast_counter, self._diagnostics, self._pages)
         )
@@ -532,17 +537,28 @@ class DashboardServer:
     # --- writes ---
 
     def _token_refusal(self, request: web.Request) -> tuple[int, str] | None:
-        """Why a write request may not write (status, message), or None when its token is right."""
+        """Why a write request may not write (status, message), or None when its token is right.
+
+        Each request counts against the rate of its connection and of the token it gave (and, when
+        refused, of all refused requests): past :data:`WRITES_PER_SECOND` it is a 429.
+        """
         supplied = request.headers.get(TOKEN_HEADER, "")
         if not supplied:
             authorization = request.headers.get("Authorization", "")
             if authorization.lower().startswith("bearer "):
                 supplied = authorization[7:].strip()
+        refusal: tuple[int, str] | None = None
         if not supplied:
-            return 401, "read-only: writing a field needs the token the ladder command printed at start"
-        if not secrets.compare_digest(supplied.encode(), self.token.encode()):
-            return 403, "wrong token: use the one the ladder command printed at start"
-        return None
+            refusal = 401, "read-only: writing a field needs the token the ladder command printed at start"
+        elif not secrets.compare_digest(supplied.encode(), self.token.encode()):
+            refusal = 403, "wrong token: use the one the ladder command printed at start"
+        now = time.monotonic()
+        peer = request.transport.get_extra_info("peername") if request.transport is not None else None
+        keys = [("connection", str(peer)), ("token", supplied)] + ([("refused", "")] if refusal else [])
+        if not all([self._write_rate.allow(key, now) for key in keys]):  # every bucket charged
+            return 429, (f"too many writes: at most {WRITES_PER_SECOND} a second per connection and per "
+                         "token; nothing was written")
+        return refusal
 
     async def _check_token(self, request: web.Request) -> web.Response:
         """Whether the request's token may write: 200 ``{"write": true}``, else as a write is refused."""
@@ -557,8 +573,7 @@ class DashboardServer:
         refusal = self._token_refusal(request)
         if refusal is not None:
             status, message = refusal
-            logger.warning("dashboard: write to %r from %s refused: %s",
-                           request.match_info["name"], request.remote, message)
+            self._log_refusal(f"write to {request.match_info['name']!r} from {request.remote} refused: {message}")
             return _refuse(status, message)
         name = request.match_info["name"]
         field = self._fields_by_name.get(name)
@@ -599,6 +614,26 @@ class DashboardServer:
             raise _BadBody(413, f"field {name!r}: the request body is over {MAX_BODY_BYTES} bytes") from None
         except asyncio.TimeoutError:
             raise _BadBody(408, f"field {name!r}: the request body did not arrive within {BODY_TIMEOUT_S:g} s") from None
+
+
+class RateLimit:
+    """At most ``per_second`` events a second for each key, in bursts of up to as many (a token
+    bucket per key); keeps at most ``max_keys`` keys, forgetting the least recently used."""
+
+    def __init__(self, per_second: float, max_keys: int = 1024) -> None:
+        self.per_second = per_second
+        self.max_keys = max_keys
+        self._buckets: collections.OrderedDict[Any, tuple[float, float]] = collections.OrderedDict()
+
+    def allow(self, key: Any, now: float) -> bool:
+        """Count one event for ``key`` at ``now`` (monotonic seconds); False past the rate."""
+        level, since = self._buckets.pop(key, (self.per_second, now))
+        level = min(self.per_second, level + (now - since) * self.per_second)
+        allowed = level >= 1.0
+        self._buckets[key] = (level - 1.0 if allowed else level, now)
+        while len(self._buckets) > self.max_keys:
+            self._buckets.popitem(last=False)
+        return allowed
 
 
 class _BadBody(Exception):
