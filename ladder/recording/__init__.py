@@ -8,6 +8,7 @@ scenario run's picture. From Python: :class:`Recording` (``start()`` before the 
 """
 
 from ladder.recording.files import DEFAULT_KEEP, DEFAULT_MAX_BYTES, Rotation, existing_parts
+from ladder.recording.reader import RecordingData, read_recording
 from ladder.recording.recorder import (
     TOPIC_DEVICES,
     TOPIC_DIAGNOSTICS,
@@ -32,10 +33,12 @@ __all__ = [
     "TOPIC_LOOPS",
     "TOPIC_TOASTS",
     "RecorderRequest",
+    "RecordingData",
     "Recording",
     "RecordingReport",
     "RecordingSettings",
     "Rotation",
     "check_settings",
     "existing_parts",
+    "read_recording",
 ]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,15 +104,14 @@ class RecordingData:
         return "\n".join(lines)
 
 
-def _mcap_readers() -> tuple[Any, Any, tuple[type[BaseException], ...]]:
+def _mcap_readers() -> tuple[Any, Any]:
     try:
         from mcap import records
-        from mcap.exceptions import McapError
         from mcap.stream_reader import StreamReader
     except ImportError:
         raise LadderError("reading a recording needs the mcap package, which is not installed: "
                           "pip install mcap") from None
-    return StreamReader, records, (McapError, EOFError, ValueError, struct.error)
+    return StreamReader, records
 
 
 @dataclass
@@ -126,12 +124,18 @@ class _Part:
 
 def _read_part(path: Path) -> _Part:
     """Every metadata record and message of one part; up to where it ends, if it ends early."""
-    stream_reader, records, failures = _mcap_readers()
+    stream_reader, records = _mcap_readers()
     metadata: dict[str, dict[str, str]] = {}
     messages: list[tuple[int, str, bytes]] = []
     channels: dict[int, str] = {}
     cut_short = None
-    with open(path, "rb") as file:
+    if not path.is_file():  # a folder, a FIFO (that would never end), a device
+        raise LadderError(f"{str(path)!r}: not a regular file, so not a recording")
+    try:
+        file = open(path, "rb")
+    except OSError as error:
+        raise LadderError(f"{str(path)!r}: cannot be read: {error.strerror or error}") from None
+    with file:
         try:
             for record in stream_reader(file).records:
                 if isinstance(record, records.Message):
@@ -142,8 +146,10 @@ def _read_part(path: Path) -> _Part:
                     channels[record.id] = record.topic
                 elif isinstance(record, records.Metadata):
                     metadata[record.name] = dict(record.metadata)
-        except failures as error:
-            cut_short = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
+        except Exception as error:  # noqa: BLE001 - damage: McapError, a bad zstd or lz4 frame, a record
+            # claiming 2^40 or 2^63 bytes (MemoryError, OverflowError)... read up to there, and say so
+            text = str(error)[:200]
+            cut_short = f"{type(error).__name__}: {text}" if text else type(error).__name__
     messages.sort(key=lambda message: message[0])
     return _Part(path, metadata, messages, cut_short)
 
@@ -201,34 +207,44 @@ def read_recording(path: str | Path, *, start_s: float | None = None, end_s: flo
     end = None
     if "ladder.end" in metadata:
         end = {key: _maybe_json(value) for key, value in metadata["ladder.end"].items()}
+    unreadable = 0
     for log_ns, topic, data in _messages(kept):
         t = (log_ns - origin_ns) / 1e9
         if not begin <= t <= finish:
             continue
         try:
-            message = json.loads(data)
-        except ValueError:
-            continue
-        if topic.startswith(TOPIC_LOOPS):
-            _add_tick(loops, timeline, topic[len(TOPIC_LOOPS):], t, message)
-        elif topic == TOPIC_FIELDS:
-            for name, value in message.items():
-                timeline.add_sample(name, t, value)
-        elif topic == TOPIC_DEVICES:
-            for device, state in (message.get("devices") or {}).items():
-                for key, value in state.items():
-                    timeline.add_sample(f"{device}.{key}", t, value)
-        elif topic == TOPIC_TOASTS:
-            timeline.add_toast(t, message.get("message", ""), _LEVEL_NAMES.get(message.get("level"), "info"),
-                               message.get("loop"))
-        elif topic == TOPIC_EVENTS:
-            timeline.add_event(TimelineEvent(t, message.get("step") or 0, message.get("kind", ""),
-                                             message.get("text", ""), message.get("detail") or {}))
-        elif topic == TOPIC_DIAGNOSTICS:
-            diagnostics.append((t, message.get("devices") or {}))
+            _add_message(timeline, loops, diagnostics, topic, t, json.loads(data))
+        except (ValueError, TypeError, AttributeError, KeyError):  # not JSON, or not of its topic's shape
+            unreadable += 1
+    if unreadable:
+        problems.append(f"{unreadable} message(s) could not be read (not of their topic's shape): left out")
     timeline.loops = {name: ticks.statistics() for name, ticks in loops.items()}
     return RecordingData(path, [part.path for part in kept], run, fields, timeline, loops, diagnostics, end,
                          problems, origin_ns, duration)
+
+
+def _add_message(timeline: Timeline, loops: dict[str, LoopTicks], diagnostics: list[tuple[float, dict[str, Any]]],
+                 topic: str, t: float, message: Any) -> None:
+    """One recorded message into the timeline; raises TypeError / AttributeError for a wrong shape."""
+    if not isinstance(message, dict):
+        raise TypeError(f"a {topic} message is a {type(message).__name__}")
+    if topic.startswith(TOPIC_LOOPS):
+        _add_tick(loops, timeline, topic[len(TOPIC_LOOPS):], t, message)
+    elif topic == TOPIC_FIELDS:
+        for name, value in message.items():
+            timeline.add_sample(name, t, value)
+    elif topic == TOPIC_DEVICES:
+        for device, state in (message.get("devices") or {}).items():
+            for key, value in state.items():
+                timeline.add_sample(f"{device}.{key}", t, value)
+    elif topic == TOPIC_TOASTS:
+        timeline.add_toast(t, message.get("message", ""), _LEVEL_NAMES.get(message.get("level"), "info"),
+                           message.get("loop"))
+    elif topic == TOPIC_EVENTS:
+        timeline.add_event(TimelineEvent(t, message.get("step") or 0, message.get("kind", ""),
+                                         message.get("text", ""), message.get("detail") or {}))
+    elif topic == TOPIC_DIAGNOSTICS:
+        diagnostics.append((t, message.get("devices") or {}))
 
 
 def _messages(parts: list[_Part]) -> Iterator[tuple[int, str, bytes]]:

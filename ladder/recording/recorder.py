@@ -154,6 +154,9 @@ class RecorderRequest:
     base: Path
     rotation: Rotation
     options: Mapping[str, str]
+    #: Called (from any thread) when the recorder stops writing on its own (a full disk): the
+    #: run is told, with a toast.
+    on_problem: Callable[[str], None] | None = None
 
     def stream_path(self, suffix: str) -> Path:
         """``run.mcap`` and ``".can0.log"`` -> ``run.can0.log``."""
@@ -397,7 +400,7 @@ class Recording:
             options = {key.partition(".")[2]: value for key, value in self.settings.options.items()
                        if key.partition(".")[0] == name}
             try:
-                recorder = factory(RecorderRequest(base, self.settings.rotation, options))
+                recorder = factory(RecorderRequest(base, self.settings.rotation, options, self._tell))
                 recorder.start()
             except Exception as error:  # noqa: BLE001 - the run goes on without that recorder
                 problem = f"recorder {name!r} could not start: {type(error).__name__}: {error}"
@@ -430,12 +433,12 @@ class Recording:
             runner.tick_sink = None
         duration = time.monotonic() - self._started_monotonic
         files = self.stream.parts()
-        total = self.stream.bytes_written
         cpu = self._thread_cpu_s
         for report in self._recorder_reports.values():
             files += [Path(path) for path in report.get("files", [])]
-            total += int(report.get("bytes", 0))
             cpu += float(report.get("cpu_s", 0.0))
+        # What is on disk, whatever stopped a writer half way (a full disk) and what it counted.
+        total = sum(path.stat().st_size for path in files if path.is_file())
         self._report = RecordingReport(files, total, duration, dict(self.stream.messages_by_topic), cpu,
                                        dict(self.dropped_ticks), self._recorder_reports, self.problems)
         return self._report
@@ -470,6 +473,7 @@ class Recording:
             problem = f"recording stopped: {type(error).__name__}: {error}"
             logger.exception("recording %s: %s", self.settings.path, problem)
             self.problems.append(problem)
+            self._tell(problem)
             for runner in self._runners:
                 runner.tick_sink = None
             try:
@@ -478,6 +482,13 @@ class Recording:
                 pass
         finally:
             self._thread_cpu_s = time.thread_time() - cpu_started
+
+    def _tell(self, problem: str) -> None:
+        """A toast (ERROR) for a recording that stopped writing while the run goes on."""
+        try:
+            self.host.toasts.post(problem, None, level="error")
+        except Exception:  # noqa: BLE001 - telling must not take the recorder down too
+            logger.exception("recording: could not post a toast")
 
     def _wall_ns(self, monotonic_ns: int) -> int:
         return monotonic_ns + self._offset_ns
