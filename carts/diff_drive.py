@@ -45,6 +45,7 @@ from drivers.canopen import (
     CanOpenNetworkSettings,
     Cia402Drive,
     Cia402DriveSettings,
+    check_node_ids,
 )
 from ladder import CartDefinition, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 
@@ -115,7 +116,12 @@ class DiffDriveCart(CartDefinition):
     @classmethod
     def check_config(cls, config: Mapping[str, Any], source: str) -> DiffDriveConfig:
         """The config read and checked; a ConfigError naming ``source``, table, key and value."""
-        return read_cart_config(DiffDriveConfig, config, source)
+        settings = read_cart_config(DiffDriveConfig, config, source)
+        nodes = {"left": settings.left.node_id, "right": settings.right.node_id}
+        if settings.battery is not None:
+            nodes["battery"] = settings.battery.node_id
+        check_node_ids(settings.can, nodes, source)
+        return settings
 
     linear_velocity_cmd = upper_io(0.0, minimum=-2.0, maximum=2.0, unit="m/s",
                                    description="commanded forward speed")

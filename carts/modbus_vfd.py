@@ -17,6 +17,7 @@ from carts.config import read_cart_config
 from carts.single_axis import SingleAxisCart, TractionSettings
 from drivers.modbus.battery import ModbusBattery, ModbusBatterySettings
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
+from drivers.modbus.link import check_unit_ids
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,12 @@ class ModbusVfdCart(SingleAxisCart):
     @classmethod
     def check_config(cls, config: Mapping[str, Any], source: str) -> ModbusVfdConfig:
         """The config read and checked; a ConfigError naming ``source``, table, key and value."""
-        return read_cart_config(ModbusVfdConfig, config, source)
+        settings = read_cart_config(ModbusVfdConfig, config, source)
+        links = {"traction": settings.traction.link}
+        if settings.battery is not None:
+            links["battery"] = settings.battery.link
+        check_unit_ids(links, source)
+        return settings
 
     def init(self) -> None:
         settings = self.check_config(self.config, "config")

@@ -16,6 +16,7 @@ from drivers.canopen.settings import (
     Cia402DriveSettings,
     Cia402Mode,
     DriveUnits,
+    check_node_ids,
 )
 
 __all__ = [
@@ -28,4 +29,5 @@ __all__ = [
     "Cia402Mode",
     "DriveUnits",
     "UnitsError",
+    "check_node_ids",
 ]

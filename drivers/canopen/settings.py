@@ -7,12 +7,13 @@ file passes its tables straight in.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import ClassVar
 from importlib import resources
 from drivers.base import OperatingMode
 from drivers.canbus import CanBusSettings
-from drivers.config import Range, setting, settings_keys_markdown
+from drivers.config import ConfigError, Range, setting
 from drivers.units import DriveUnits, UnitsSettingError
 
 
@@ -391,3 +392,14 @@ KEY_TABLES = (
     ("battery", CanOpenBatterySettings),
 )
 
+
+def check_node_ids(network: CanOpenNetworkSettings, nodes: Mapping[str, int], source: str) -> None:
+    """Refuse two nodes of one CAN network on one node id, and a node on the controller's own id
+    (their SDO, PDO, EMCY and heartbeat COB-IDs would be shared): a ConfigError naming the tables.
+    ``nodes``: table name -> node id, for the devices on ``network``."""
+    taken: dict[int, str] = {network.controller_node_id: "can.controller_node_id (this controller)"}
+    for table, node_id in nodes.items():
+        if node_id in taken:
+            raise ConfigError(f"{source}: {table}", "node_id",
+                              f"{node_id} is {taken[node_id]}'s too: the nodes of one CAN bus need ids of their own")
+        taken[node_id] = f"[{table}]"

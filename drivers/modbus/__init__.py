@@ -2,7 +2,7 @@
 
 from drivers.modbus.battery import ModbusBattery, ModbusBatterySettings
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
-from drivers.modbus.link import ModbusLinkSettings
+from drivers.modbus.link import ModbusLinkSettings, check_unit_ids
 from drivers.modbus.registers import (
     BatteryRegisterMap,
     DriveRegisterMap,
@@ -39,4 +39,5 @@ __all__ = [
     "ModbusNoAnswerError",
     "RegisterSpec",
     "RegisterValueError",
+    "check_unit_ids",
 ]

@@ -22,7 +22,7 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -31,7 +31,7 @@ from pymodbus.exceptions import ModbusException, ModbusIOException
 from pymodbus.framer import FramerType
 
 from drivers.base import FaultEpisode
-from drivers.config import Range, setting
+from drivers.config import ConfigError, Range, setting
 from drivers.modbus.registers import (
     EXCEPTION_MEANINGS,
     ExceptionCode,
@@ -450,3 +450,17 @@ class ExchangeWorker:
                 "last_exchange_ms": round(self.last_exchange_s * 1000, 3),
                 "max_exchange_ms": round(self.max_exchange_s * 1000, 3),
             }
+
+
+def check_unit_ids(links: Mapping[str, ModbusLinkSettings], source: str) -> None:
+    """Refuse two devices on one Modbus line or server with one unit id (the answers of one would
+    pass for the other's): a ConfigError naming the tables. ``links``: table name -> its link."""
+    taken: dict[tuple[str, int], str] = {}
+    for table, link in links.items():
+        endpoint = link.serial_port if link.transport == "rtu" else link.endpoint()
+        key = (endpoint, link.device_id)
+        if key in taken:
+            raise ConfigError(f"{source}: {table}.link", "device_id",
+                              f"{link.device_id} is [{taken[key]}]'s too, on {link.endpoint()}: the devices of one "
+                              "Modbus line or server need unit ids of their own")
+        taken[key] = table

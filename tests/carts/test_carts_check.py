@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from carts.bench import ScriptStep
+from bench.config import ScriptStep
 from ladder import CartDefinition, upper_io
-from ladder.cli import _check_script, _run_script
+from ladder.session import check_script, run_script
 from ladder.testing import SteppedHost
 
 REPO = Path(__file__).resolve().parents[2]
@@ -198,9 +198,9 @@ def test_the_bench_script_writes_each_value_as_its_fields_type():
         gear = upper_io(1)
 
     script = (ScriptStep(at_s=0.0, set={"speed_cmd": 1, "gear": 2.0}),)
-    _check_script(Cart, script, "bench.toml")
+    check_script(Cart, script, "bench.toml")
     with SteppedHost(Cart) as host:
-        _run_script(host, script, time.monotonic(), threading.Event())
+        run_script(host, script, time.monotonic(), threading.Event())
         assert host.cart.speed_cmd == 1.0 and type(host.cart.speed_cmd) is float
         assert host.cart.gear == 2 and type(host.cart.gear) is int
 
@@ -208,7 +208,7 @@ def test_the_bench_script_writes_each_value_as_its_fields_type():
 def test_the_bench_peers_command_names_an_unreadable_config_in_one_line(tmp_path: Path):
     config = tmp_path / "bench.toml"
     config.write_bytes("speed = 1\n".encode("utf-16"))
-    result = subprocess.run([sys.executable, "-m", "carts.bench", "peers", "--config", str(config)],
+    result = subprocess.run([sys.executable, "-m", "bench", "peers", "--config", str(config)],
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert result.stderr == f"simulators: {config}: is UTF-16 text (it starts with a UTF-16 byte-order mark); " \
@@ -253,7 +253,7 @@ def test_every_config_error_reads_file_table_key_message(ladder, tmp_path: Path,
 
 
 def test_placeholders_in_lists_and_at_the_top_level_name_where_they_are():
-    from carts.bench import substitute
+    from bench import substitute
     from drivers.config import ConfigError
 
     values = {"can": {"channel": "bench-bus"}}
