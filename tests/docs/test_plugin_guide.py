@@ -13,7 +13,7 @@ says what it is:
 - ``<!-- fragment -->``: a piece of something larger, only checked for syntax.
 
 Each key table between ``<!-- generated: COMMAND -->`` and ``<!-- end generated -->`` must be what
-COMMAND prints (``carts.bench.bench_keys_markdown()`` for ``[bench]``,
+COMMAND prints (``bench.bench_keys_markdown()`` for ``[bench]``,
 ``drivers.settings_keys.driver_keys_markdown()`` for a driver's settings), so it cannot drift from
 the code.
 """
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import ast
 import builtins
-import dis
 import dataclasses
+import dis
 import functools
 import importlib
 import json
@@ -41,9 +41,9 @@ from typing import Any
 
 import pytest
 
-from carts.bench import bench_keys_markdown
+from bench import bench_keys_markdown
 from drivers.settings_keys import DRIVER_MODULES, driver_keys_markdown
-from drivers.testing import time_factor
+from tests.support import time_factor
 
 REPO = Path(__file__).resolve().parents[2]
 GUIDE = REPO / "docs" / "plugin-guide.md"
@@ -271,10 +271,10 @@ def generated_regions() -> dict[str, str]:
 
 def test_the_bench_table_is_what_the_code_generates():
     regions = generated_regions()
-    assert "python -m carts.bench keys" in regions, "the guide has no generated [bench] table"
-    assert regions["python -m carts.bench keys"].strip() == bench_keys_markdown().strip(), (
+    assert "python -m bench keys" in regions, "the guide has no generated [bench] table"
+    assert regions["python -m bench keys"].strip() == bench_keys_markdown().strip(), (
         "the [bench] table in docs/plugin-guide.md differs from the code: paste the output of "
-        "`python -m carts.bench keys` between its markers"
+        "`python -m bench keys` between its markers"
     )
 
 
