@@ -222,6 +222,9 @@ class SimulatedNode:
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self._preop_timer: threading.Timer | None = None
+        #: A master wrote 0x1017 since the last reset: the library's NMT started (or stopped) the
+        #: heartbeat at that write, so the post-boot-up timer must not start a second stream.
+        self._heartbeat_period_written = False
 
     # -- bus ---------------------------------------------------------------------------------
 
@@ -321,6 +324,7 @@ class SimulatedNode:
             self._pdo_dirty = True
             self._pending_rpdo.clear()
             self._held_emergencies.clear()
+            self._heartbeat_period_written = False
             if application:
                 self.reset_application()
             if self.silent:
@@ -338,7 +342,7 @@ class SimulatedNode:
 
     def _start_heartbeat_after_bootup(self) -> None:
         with self._lock:
-            if self.silent or self.heartbeat_suppressed:
+            if self.silent or self.heartbeat_suppressed or self._heartbeat_period_written:
                 return
             (period,) = struct.unpack("<H", self.node.get_data(0x1017, 0))
             self.node.nmt.start_heartbeat(period)
@@ -416,8 +420,10 @@ class SimulatedNode:
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
         if 0x1400 <= index <= 0x1BFF:
             self._pdo_dirty = True
-        if index == 0x1017 and self.heartbeat_suppressed:
-            self.node.nmt.stop_heartbeat()  # nmt.on_write, called before us, restarted it
+        if index == 0x1017:
+            self._heartbeat_period_written = True
+            if self.heartbeat_suppressed:
+                self.node.nmt.stop_heartbeat()  # nmt.on_write, called before us, restarted it
         self.write_object(index, subindex, od.decode_raw(data))
 
     def read_object(self, index: int, subindex: int) -> Any:

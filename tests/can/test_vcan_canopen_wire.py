@@ -263,6 +263,15 @@ def test_a_bench_run_on_vcan0_is_cia301_frame_by_frame(candump, vcan_channel, tm
         assert states[:1] == [0x00], (node, states)
         assert node == 10 or 0x05 in states, (node, states)
         assert any(f.can_id == 0x180 + node for f in frames), node
+    # One heartbeat stream per node: two heartbeats of one state are a producer period apart
+    # (one sent at once on a change of state, as CANopenNode does, is allowed).
+    period_s = 0.1 * FACTOR  # heartbeat_period_ms of the config, scaled
+    for node in (1, 2):
+        beats = [f for f in frames if f.function == "heartbeat" and f.node == node]
+        close = [(earlier.time, round((later.time - earlier.time) * 1000, 1))
+                 for earlier, later in zip(beats, beats[1:])
+                 if earlier.data == later.data != b"\x00" and later.time - earlier.time < 0.35 * period_s]
+        assert close == [], f"node {node}: heartbeats closer than a period (at, ms apart): {close}"
 
 
 @pytest.mark.vcan

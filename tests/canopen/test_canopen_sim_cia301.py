@@ -226,6 +226,43 @@ def test_power_on_sends_the_bootup_before_any_heartbeat(simulation, wire):
     assert node_frames(wire, 0)[0] is bootup
 
 
+def _heartbeat_gaps(wire: Wire, since: int) -> list[float]:
+    """The time between each two heartbeats (boot-up excluded) the node sent after ``since``."""
+    stamps = [m.timestamp for m in wire.since(since)
+              if m.arbitration_id == HEARTBEAT_BASE + NODE and bytes(m.data) != BOOTUP]
+    return [later - earlier for earlier, later in zip(stamps, stamps[1:])]
+
+
+@pytest.mark.parametrize("reset", [None, NMT_RESET_COMMUNICATION, NMT_RESET_NODE],
+                         ids=["power-on", "reset-communication", "reset-node"])
+def test_one_heartbeat_stream_when_0x1017_is_written_right_after_the_bootup(simulation, wire, monkeypatch, reset):
+    """CiA 301: a producer sends one heartbeat each 0x1017 period. A master that writes 0x1017 as
+    soon as it hears the boot-up (as the driver does) must start one stream, not a second one
+    beside the node's own start after its boot-up (seen on vcan0: two heartbeats 14-42 ms apart)."""
+    monkeypatch.setattr("drivers.canopen.sim.BOOTUP_TO_HEARTBEAT_S", 0.115)  # a little after the stream's second beat
+    period_ms = 100
+    simulation.add(SimulatedCia402Drive(NODE))
+    mark = 0
+    if reset is not None:
+        assert wire.wait_for(from_node(HEARTBEAT_BASE + NODE), ANSWER_S, 0) is not None, "no boot-up"
+        mark = wire.mark()
+        wire.nmt(reset, NODE)
+    assert wire.wait_for(lambda m: m.arbitration_id == HEARTBEAT_BASE + NODE and bytes(m.data) == BOOTUP,
+                         ANSWER_S, mark) is not None, "no boot-up"
+    sdo_write(wire, 0x1017, 0, struct.pack("<H", period_ms))
+    beats = wire.mark()
+    time.sleep(1.0)  # a window to count heartbeats in, not synchronisation
+    gaps = _heartbeat_gaps(wire, beats)
+    assert len(gaps) >= 4, gaps
+    assert min(gaps) > 0.35 * period_ms / 1000, f"two heartbeats {min(gaps) * 1000:.1f} ms apart: {gaps}"
+    # and later writes of 0x1017 restart the one stream at the new period
+    sdo_write(wire, 0x1017, 0, struct.pack("<H", 2 * period_ms))
+    beats = wire.mark()
+    time.sleep(1.0)
+    gaps = _heartbeat_gaps(wire, beats)
+    assert gaps and min(gaps) > period_ms / 1000, gaps
+
+
 # -- PDO rules ----------------------------------------------------------------------------------
 
 
