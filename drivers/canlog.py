@@ -6,7 +6,8 @@ R.mcap`` starts it with the recording's base path before the cart's ``init()``, 
 configuration of the drives is in the log too. While it runs, the first bus
 :func:`drivers.canbus.open_can_bus` opens on a channel gets a listening bus of its own on that
 channel (a tap), with its own thread, which reads in batches every 50 ms and writes
-``R.<channel>.log``. A tap hears every frame on the wire: the other nodes' and those this process
+``R.<channel>.log`` in time order (a frame is held for up to :data:`REORDER_S` in case one stamped
+earlier is still on its way). A tap hears every frame on the wire: the other nodes' and those this process
 sends, periodic ones included (it is another bus object on ``virtual``, another socket on
 SocketCAN, which loops back this machine's frames, including those the kernel's broadcast
 manager sends, and another member of the group on ``udp_multicast``). So nothing in the
@@ -25,6 +26,8 @@ log becomes ``R.<channel>.0001.log`` and so on, the oldest removed past the coun
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import re
 import threading
@@ -45,6 +48,10 @@ logger = logging.getLogger("ladder.drivers.canlog")
 FORMATS = {"log": ".log", "blf": ".blf", "asc": ".asc"}
 #: How often a tap reads what its bus received and writes it.
 BATCH_S = 0.05
+#: How long a frame waits for others stamped before it. On ``virtual`` (and across a hub) a frame
+#: is stamped on its sender's thread before it is queued, so a sender held up between the two
+#: (seen: 17 ms on a loaded machine) delivers it after frames stamped later.
+REORDER_S = 0.5
 _RECEIVE_WAIT_S = 0.2
 
 
@@ -156,23 +163,29 @@ class _Tap:
         bus = self._bus
         assert bus is not None
         cpu_started = time.thread_time()
+        # (stamp, arrival order, monotonic arrival time, frame): the earliest stamp first.
+        held: list[tuple[float, int, float, can.Message]] = []
+        arrivals = itertools.count()
+        newest_stamp = -float("inf")
         try:
             while True:
                 stopping = self._stop.is_set()
-                batch = []
                 message = bus.recv(0 if stopping else _RECEIVE_WAIT_S)
+                arrived = time.monotonic()
                 while message is not None:
-                    batch.append(message)
+                    heapq.heappush(held, (message.timestamp, next(arrivals), arrived, message))
+                    newest_stamp = max(newest_stamp, message.timestamp)
                     message = bus.recv(0)
-                # On `virtual` a frame is stamped on its sender's thread before it is queued, so
-                # two senders' frames can arrive out of their stamps' order: written in time order.
-                batch.sort(key=lambda frame: frame.timestamp)
-                for frame in batch:
-                    self.log.write(frame)
-                self.frames += len(batch)
-                self.log.rotate_if_due()
+                # Out once a frame stamped REORDER_S later came, or it waited REORDER_S itself.
+                written = 0
+                while held and (stopping or held[0][0] <= newest_stamp - REORDER_S
+                                or held[0][2] <= arrived - REORDER_S):
+                    self.log.write(heapq.heappop(held)[3])
+                    written += 1
+                self.frames += written
                 if stopping:
-                    break  # what came before the stop is written
+                    break  # what came before the stop is written (in this part: none opens empty)
+                self.log.rotate_if_due()
                 self._stop.wait(BATCH_S)
         except Exception as error:  # noqa: BLE001 - the log ends; the cart's own bus is not touched
             self.error = f"{type(error).__name__}: {error}"
