@@ -53,6 +53,9 @@ class CanOpenSimulatorSettings:
                                             "`drives` or `bms`)")
     bms_state_of_charge: float = _key(90.0, unit="%", doc="each BMS's charge at start")
     bms_time_scale: float = _key(1.0, doc="how many times faster than real time the packs discharge")
+    drives_power_loss: Literal["coast", "brake"] = _key(
+        "coast", doc="what a drive's motor does when its power goes (the `silence` fault): `coast` (it "
+                     "runs down as with the power stage off) or `brake` (its holding brake stops it at once)")
 
     RANGES: ClassVar[dict[str, Range]] = {"bms_state_of_charge": _PERCENT, "bms_time_scale": _POSITIVE}
 

@@ -94,7 +94,8 @@ class CanOpenControl(SimulatorControl):
         node = self._node(device)
         node.advance(time.monotonic())
         common = {
-            "nmt_state": node.nmt_state,
+            "powered": not node.silent,  # the silence fault is a node's power going
+            "nmt_state": "POWER_OFF" if node.silent else node.nmt_state,
             "heartbeat": not (node.silent or node.heartbeat_suppressed),
             "silent": node.silent,
         }
@@ -102,8 +103,8 @@ class CanOpenControl(SimulatorControl):
             return {"state_of_charge": round(node.state_of_charge, 3), "voltage": round(node.voltage, 3), **common}
         units = device.detail["velocity_units_per_rpm"]
         return {
-            "enabled": node.cia402_state.name == "OPERATION_ENABLED",
-            "cia402_state": node.cia402_state.name,
+            "enabled": node.powered and node.cia402_state.name == "OPERATION_ENABLED",
+            "cia402_state": node.cia402_state.name if node.powered else "POWER_OFF",
             "controlword": int(node.controlword),
             "commanded_velocity": float(node.target_velocity) / units,
             "actual_velocity": round(node.velocity / units, 3),

@@ -174,9 +174,9 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
 
 #: Per device kind, the keys of its observed state.
 DEVICE_KEYS: dict[str, tuple[str, ...]] = {
-    "canopen drive": ("enabled", "cia402_state", "nmt_state", "controlword", "commanded_velocity",
+    "canopen drive": ("powered", "enabled", "cia402_state", "nmt_state", "controlword", "commanded_velocity",
                       "actual_velocity", "fault_code", "heartbeat", "silent", "following"),
-    "canopen bms": ("state_of_charge", "voltage", "nmt_state", "heartbeat", "silent"),
+    "canopen bms": ("state_of_charge", "voltage", "powered", "nmt_state", "heartbeat", "silent"),
     "modbus server": ("up", "silent", "delay_ms"),
     "modbus drive": ("enabled", "commanded_velocity", "actual_velocity", "controlword", "fault_code", "stall",
                      "silent"),

@@ -103,7 +103,7 @@ def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config
     drives = []
     try:
         for node_id in settings.drives:
-            drives.append(simulation.add(SimulatedCia402Drive(node_id)))
+            drives.append(simulation.add(SimulatedCia402Drive(node_id, power_loss_stop=settings.drives_power_loss)))
         for node_id in settings.bms:
             simulation.add(SimulatedBms(node_id, state_of_charge=settings.bms_state_of_charge,
                                         time_scale=settings.bms_time_scale))

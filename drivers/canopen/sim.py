@@ -590,9 +590,15 @@ class SimulatedCia402Drive(SimulatedNode):
     0x6060 is refused while controlword bit 8 is set), ``mode_display_delay_s`` (0x6061 shows -1 for
     that long after a change, and the drive holds meanwhile), ``fault_reset_needs_edge`` (False:
     bit 7 held high resets a fault too).
+
+    Power loss (:meth:`go_silent`): the drive answers nothing, its power stage is off and its state
+    machine gone (:attr:`powered` is False, the target and controlword lost); its motor coasts down
+    as with the power stage off, or, with ``power_loss_stop = "brake"``, its holding brake stops it
+    at once. When the power comes back it boots afresh.
     """
 
     kind = "drive"
+    POWER_LOSS_STOPS = ("coast", "brake")
 
     def __init__(
         self,
@@ -615,7 +621,11 @@ class SimulatedCia402Drive(SimulatedNode):
         refuses_mode_change_while_halted: bool = False,
         mode_display_delay_s: float = 0.0,
         fault_reset_needs_edge: bool = True,
+        power_loss_stop: str = "coast",
     ) -> None:
+        if power_loss_stop not in self.POWER_LOSS_STOPS:
+            raise ValueError(f"power_loss_stop must be one of {', '.join(self.POWER_LOSS_STOPS)}, got {power_loss_stop!r}")
+        self.power_loss_stop = power_loss_stop
         self.time_constant_s = time_constant_s
         self.target_window = target_window
         self.position_window = position_window
@@ -685,6 +695,32 @@ class SimulatedCia402Drive(SimulatedNode):
         self._homing_leg: _HomingLeg | None = None
 
     # -- fault injection -------------------------------------------------------------------------
+
+    @property
+    def powered(self) -> bool:
+        """Whether the drive has power (False from :meth:`go_silent` to :meth:`resume`)."""
+        return not self.silent
+
+    def go_silent(self) -> None:
+        """Fault injection: the drive's power goes (see the class docstring)."""
+        with self._lock:
+            self.advance(time.monotonic())
+            super().go_silent()
+            self.cia402_state = Cia402State.NOT_READY_TO_SWITCH_ON  # nothing drives the motor
+            self._left_operation_enabled()
+            self.controlword = 0
+            self.target_velocity = 0
+            self.target_torque = 0
+            self.torque = 0
+            self.position_target = None
+            if self.power_loss_stop == "brake":
+                self.velocity = 0.0
+
+    def resume(self, reboot: bool = True) -> None:
+        with self._lock:
+            if not reboot and self.silent:
+                self.cia402_state = Cia402State.SWITCH_ON_DISABLED  # its own initialisation done
+            super().resume(reboot)
 
     def inject_fault(self, code: int = 0x2310, register: int = 0x03, data: bytes = b"") -> None:
         """Go to FAULT (via FAULT REACTION) and send an EMCY with ``code`` (default overcurrent)."""
@@ -1145,6 +1181,9 @@ class SimulatedCia402Drive(SimulatedNode):
             self._enter_mode(self.requested_mode, self._mode_change_due)
         elapsed = min(now - last, 0.5)
         if elapsed <= 0 or not self.following:
+            return
+        if self.silent and self.power_loss_stop == "brake":
+            self.velocity = 0.0  # the holding brake holds
             return
         self.torque = self._effective_torque()
         enabled = self.cia402_state is Cia402State.OPERATION_ENABLED

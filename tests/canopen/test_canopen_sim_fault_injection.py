@@ -87,3 +87,58 @@ def test_the_bms_state_of_charge_jump_and_voltage_sag_reach_the_master(simulatio
     assert node.sdo[0x2001].raw / 100 == pytest.approx(volts_before - 6.0, abs=0.05)
     with pytest.raises(ValueError, match="0..100"):
         bms.set_state_of_charge(120.0)
+
+
+def _enable_at(node: canopen.RemoteNode, rpm: int) -> None:
+    """Profile velocity, OPERATION ENABLED through CiA 402's shutdown / switch on / enable
+    operation controlwords (0x06, 0x07, 0x0F), target velocity ``rpm``; all by SDO."""
+    node.sdo[0x6060].raw = 3
+    for controlword in (0x06, 0x07, 0x0F):
+        node.sdo[0x6040].raw = controlword
+    node.sdo[0x60FF].raw = rpm
+    assert node.sdo[0x6041].raw & 0x006F == 0x0027  # CiA 402: operation enabled
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("stop", SimulatedCia402Drive.POWER_LOSS_STOPS)
+def test_a_drive_whose_power_goes_is_not_enabled_and_its_motor_not_driven(simulation, master, stop):
+    """The silence fault is the drive's power going: nothing answers, nothing drives the motor
+    (it runs down as with the power stage off, or its brake holds), and its target is lost; with
+    the power back it boots afresh into SWITCH ON DISABLED (CiA 402: after its initialisation)."""
+    drive = simulation.add(SimulatedCia402Drive(DRIVE_NODE, power_loss_stop=stop))
+    node = master.add_node(DRIVE_NODE, packaged_eds(DRIVE_EDS))
+    node.sdo.RESPONSE_TIMEOUT = 0.3 * FACTOR
+    _enable_at(node, 600)
+    deadline = time.monotonic() + 5 * FACTOR
+    while drive.velocity < 590 and time.monotonic() < deadline:
+        node.sdo[0x606C].raw  # the drive's velocity actual, as a master reads it
+        drive.advance(time.monotonic())
+    assert drive.velocity >= 590
+
+    drive.go_silent()
+    assert not drive.powered
+    assert drive.cia402_state is not Cia402State.OPERATION_ENABLED
+    assert (drive.target_velocity, drive.controlword) == (0, 0)
+    if stop == "brake":
+        assert drive.velocity == 0.0
+    else:
+        assert 0 < drive.velocity <= 600  # free-wheeling, not stopped dead
+    with pytest.raises(canopen.SdoCommunicationError):
+        node.sdo[0x6041].raw
+    drive.advance(time.monotonic())
+    deadline = time.monotonic() + 5 * FACTOR
+    while drive.velocity > 0.5 and time.monotonic() < deadline:  # 0.5 rpm: at a standstill
+        drive.advance(time.monotonic())
+    assert drive.velocity <= 0.5
+    assert drive.cia402_state is not Cia402State.OPERATION_ENABLED  # nothing the master sent counted
+
+    drive.resume(reboot=True)
+    assert drive.powered
+    node.sdo[0x1017].raw  # it answers again
+    assert node.sdo[0x6041].raw & 0x004F == 0x0040  # CiA 402: switch on disabled
+    assert node.sdo[0x60FF].raw == 0
+
+
+def test_a_drive_refuses_a_power_loss_stop_it_does_not_know():
+    with pytest.raises(ValueError, match="power_loss_stop must be one of coast, brake, got 'spin'"):
+        SimulatedCia402Drive(DRIVE_NODE, power_loss_stop="spin")

@@ -102,7 +102,7 @@ def test_expectations_are_checked(write_scenario):
     cases = {
         '{ field = "speed", equals = 0, within_s = 1 }': "step 1.expect.field: 'speed' is no field of DiffDriveCart",
         '{ device = "can:left", key = "rpm", equals = 0, within_s = 1 }':
-            "step 1.expect: key: can:left (a canopen drive) has no key 'rpm' (keys: enabled, cia402_state",
+            "step 1.expect: key: can:left (a canopen drive) has no key 'rpm' (keys: powered, enabled, cia402_state",
         '{ field = "linear_velocity", equals = 0 }': "step 1.expect: say when: within_s",
         '{ field = "linear_velocity", within_s = 1 }': "step 1.expect: say what must hold",
         '{ field = "linear_velocity", equals = 0, within_s = 9 }':
