@@ -30,7 +30,10 @@ read 0 rather than old feedback, and while OFFLINE ``write()`` sends DISABLE VOL
 zero. Once it is heard again, a background thread resets its communication, checks its identity,
 configures and starts it again (retried every ``recovery_retry_s``; repeated failures are logged
 once when they start and once when they end); it comes back DISABLED and is enabled again only
-when the host asks. So feedback is at most ``tpdo_timeout_syncs`` SYNC periods old while the drive
+when the host asks. A drive lost by a change of NMT state without a boot-up (another master's
+STOP or ENTER PRE-OPERATIONAL: a safety controller, a service tool; or the drive on its own) is
+somebody's decision: it is held, OFFLINE, until the host calls ``reset_fault()`` (unless the
+network's ``sole_nmt_master`` says this controller is the only master). So feedback is at most ``tpdo_timeout_syncs`` SYNC periods old while the drive
 is not OFFLINE.
 
 EMCY: an EMCY becomes the :class:`~drivers.base.DriveFault` (code and text) shown while the drive
@@ -386,6 +389,7 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
             recover=self._boot_and_configure,
             retry_s=settings.recovery_retry_s,
             log_transitions=False,  # _drive_lost and _on_supervision log them
+            hold_state_changes=not self.network.settings.sole_nmt_master,
         )
         supervisor.start()
         self._supervisor = supervisor
@@ -783,6 +787,9 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
         if not self._opened:
             return
         if not self._online:
+            supervisor = self._supervisor
+            if supervisor is not None and supervisor.held and self._take_reset_request():
+                supervisor.release()  # the cart's reset: the deliberate restart of a stopped drive
             self._send_rpdo(int(Controlword.DISABLE_VOLTAGE), 0)
             return
         state = self._cia402_state

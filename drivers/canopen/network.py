@@ -34,6 +34,10 @@ node with a ``recover`` function (reset communication, configure, start: blockin
 by a background thread once it is heard again, retried every ``retry_s`` while it fails (the
 failures are one :class:`~drivers.base.FaultEpisode`, logged when they start and when they end);
 without one, it is recovered when it is heard in OPERATIONAL again with no boot-up in between.
+A supervisor made with ``hold_state_changes`` does not recover a node that left OPERATIONAL
+without a boot-up (another NMT master's STOP or ENTER PRE-OPERATIONAL, a safety controller or a
+service tool, or the node itself) until its owner calls :meth:`NodeSupervisor.release`: such a stop
+is somebody's decision, not a fault to undo.
 
 SYNC and TPDO freshness: :meth:`send_sync` keeps the times of the last SYNCs it sent, so a driver
 can tell a synchronous TPDO that stopped (``"no TPDO for 80 ms"``: N SYNCs in a row got no
@@ -319,8 +323,13 @@ class NodeSupervisor:
         recover: Callable[[], None] | None = None,
         retry_s: float = 1.0,
         log_transitions: bool = True,
+        hold_state_changes: bool = False,
     ) -> None:
         self.network = network
+        self.hold_state_changes = hold_state_changes
+        #: Lost by a change of NMT state that ``hold_state_changes`` keeps: no recovery until
+        #: :meth:`release`.
+        self.held = False
         self.watch = watch
         self.node_id = watch.node_id
         self.who = who
@@ -404,6 +413,12 @@ class NodeSupervisor:
         self._go_lost(now, reason)
         return False
 
+    def release(self) -> None:
+        """The owner's deliberate go-ahead: a held node is recovered once it is heard (as any other)."""
+        if self.held:
+            self.held = False
+            logger.info("%s: released by its owner; recovering it", self.who)
+
     def lose(self, reason: str, now: float | None = None) -> None:
         """The owner found the node lost by a rule of its own (a PDO that stopped)."""
         if self.started and not self.lost and not self.closed:
@@ -430,7 +445,7 @@ class NodeSupervisor:
         if watch.bootups != self._bootups:
             return "it sent a boot-up (it restarted)"
         if watch.left_operational != self._left_operational:
-            return f"NMT state {describe_nmt_state(watch.left_operational_to)}"
+            return self._state_change(watch.left_operational_to)
         last = watch.last_heartbeat
         state = watch.nmt_state
         if (
@@ -439,7 +454,7 @@ class NodeSupervisor:
             and last is not None
             and last - self._started_at > self._start_grace_s
         ):
-            return f"NMT state {describe_nmt_state(state)}"  # it did not take the start, or left
+            return self._state_change(state)  # it did not take the start, or left
         timeout = self.timeout_s
         if timeout is not None:
             since = self._started_at if last is None or last < self._started_at else last
@@ -447,6 +462,14 @@ class NodeSupervisor:
             if age > timeout:
                 return f"no heartbeat for {age * 1000:.0f} ms"
         return None
+
+    def _state_change(self, state: int | None) -> str:
+        """The reason for a loss by a change of NMT state; holds the node when told to."""
+        reason = f"NMT state {describe_nmt_state(state)}"
+        if self.hold_state_changes:
+            self.held = True
+            reason += ": held until reset"
+        return reason
 
     def _go_lost(self, now: float, reason: str) -> None:
         self.lost = True
@@ -480,6 +503,8 @@ class NodeSupervisor:
         # Heard since the loss (or since the last attempt began); a restarted node that sends
         # no heartbeat (its 0x1017 back at 0) said enough with its boot-up.
         heard = watch.heartbeats != self._heartbeats_at_loss or watch.bootups != self._bootups
+        if self.held:
+            return
         if self._recover is None:
             if (
                 watch.heartbeats != self._heartbeats_at_loss
@@ -513,8 +538,10 @@ class NodeSupervisor:
             state = "closed"
         elif not self.started:
             state = "not started"
+        elif self.lost:
+            state = "lost, held until reset" if self.held else "lost"
         else:
-            state = "lost" if self.lost else "ok"
+            state = "ok"
         return {
             "supervision": state,
             "reason": self.reason if self.lost else None,
@@ -717,6 +744,7 @@ class CanOpenNetwork:
         recover: Callable[[], None] | None = None,
         retry_s: float = 1.0,
         log_transitions: bool = True,
+        hold_state_changes: bool = False,
     ) -> NodeSupervisor:
         """Supervise ``node_id`` by the rules of the module docstring (one supervisor per node).
 
@@ -724,7 +752,9 @@ class CanOpenNetwork:
         still watched). ``on_change(lost, reason)`` is called on each transition. ``recover``:
         a blocking function that brings the node back (run on a background thread; it raises
         when it cannot). ``log_transitions``: log losses and recoveries as a fault episode (off
-        when the owner logs them itself). Call :meth:`NodeSupervisor.start` once it is started.
+        when the owner logs them itself). ``hold_state_changes``: a node lost by a change of NMT
+        state is recovered only after :meth:`NodeSupervisor.release`. Call
+        :meth:`NodeSupervisor.start` once it is started.
         """
         who = who or f"CANopen node {node_id} on {self.description}"
         watch = self.watch(node_id, who)
@@ -736,7 +766,7 @@ class CanOpenNetwork:
                     f"(by {existing.who})"
                 )
             supervisor = NodeSupervisor(
-                self, watch, who, timeout_s, on_change, recover, retry_s, log_transitions
+                self, watch, who, timeout_s, on_change, recover, retry_s, log_transitions, hold_state_changes
             )
             self._supervisors[node_id] = supervisor
         return supervisor

@@ -194,6 +194,7 @@ class CanOpenNetworkSettings:
     bus: CanBusSettings = setting(factory=CanBusSettings, doc="the python-can bus to open (`[can.bus]`, rows below)")
     controller_node_id: int = setting(127, doc="the node id of this controller: the heartbeat the drives consume (0x1016) comes from it")
     controller_heartbeat_ms: int = setting(100, unit="ms", doc="the controller's heartbeat period; 0: it sends none")
+    sole_nmt_master: bool = setting(False, doc="false: a drive that leaves OPERATIONAL without a boot-up (another NMT master's STOP, a safety controller, a service tool, the drive itself) is lost and restarted only after the cart's `reset_fault()`; true: this controller is the bus's only NMT master, so such a drive is restarted as soon as it is heard")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,10 @@ import pytest
 
 from drivers.base import DriveState, WantedState
 from drivers.canopen.cia402 import Cia402State
-from drivers.canopen.settings import Cia402DriveSettings, packaged_eds
+from drivers.canbus import CanBusSettings
+from drivers.canopen.drive import Cia402Drive
+from drivers.canopen.network import CanOpenNetwork
+from drivers.canopen.settings import CanOpenNetworkSettings, Cia402DriveSettings, packaged_eds
 from drivers.canopen.sim import SimulatedCia402Drive
 
 from .conftest import TICK_S, TickLoop, received_frames
@@ -66,10 +69,23 @@ def check_back_disabled_then_enabled(sim, drive, loop):
     loop.run_until(lambda: abs(drive.actual_velocity - 300.0) <= 5.0, 100)
 
 
+def check_held_until_reset(sim, drive, loop, raw_bus, state):
+    """A drive stopped from elsewhere stays so (no NMT from this controller: no reset, no START,
+    for a second) until the cart's reset_fault()."""
+    received_frames(raw_bus)  # what came before
+    for _ in range(round(1.0 / TICK_S)):
+        loop.tick()
+    assert [bytes(f.data) for f in received_frames(raw_bus) if f.arbitration_id == 0x000] == []
+    assert sim.nmt_state == state and drive.state is DriveState.OFFLINE
+    assert drive.diagnostics()["recovered"] == 0
+    drive.reset_fault()
+    check_back_disabled_then_enabled(sim, drive, loop)
+
+
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("command", ["STOP", "ENTER PRE-OPERATIONAL"])
-def test_a_drive_someone_else_takes_out_of_operational_is_lost_and_comes_back_disabled(
-    simulation, network, open_drive, other_master, command
+def test_a_drive_someone_else_takes_out_of_operational_is_lost_and_held_until_the_carts_reset(
+    simulation, network, open_drive, other_master, raw_bus, command
 ):
     # The TPDO watch is widened so that this test sees the heartbeat rule alone.
     sim, drive, loop = enabled_drive_at(
@@ -87,12 +103,37 @@ def test_a_drive_someone_else_takes_out_of_operational_is_lost_and_comes_back_di
     # The state shows in the drive's next heartbeat (every 50 ms): lost within 15 ticks.
     loop.run_until(lost, 15)
     state = NMT_COMMAND_LEADS_TO[command]
-    reason = f"NMT state {state} (heartbeat 0x{HEARTBEAT_STATE_BYTE[state]:02X})"
+    reason = f"NMT state {state} (heartbeat 0x{HEARTBEAT_STATE_BYTE[state]:02X}): held until reset"
     assert samples[-1] == (DriveState.OFFLINE, 0.0, reason)  # no stale velocity once lost
     assert drive.diagnostics()["last_loss_reason"] == reason
     assert drive.velocity_command == 0.0
     assert drive.wanted_state is WantedState.DISABLED
-    check_back_disabled_then_enabled(sim, drive, loop)
+    check_held_until_reset(sim, drive, loop, raw_bus, state)
+
+
+@pytest.mark.timeout(30)
+def test_as_the_sole_nmt_master_the_driver_restarts_a_drive_stopped_from_elsewhere(simulation, channel, other_master):
+    network = CanOpenNetwork(CanOpenNetworkSettings(bus=CanBusSettings(interface="virtual", channel=channel),
+                                                    sole_nmt_master=True))
+    network.open()
+    drive = None
+    try:
+        sim = simulation.add(SimulatedCia402Drive(NODE))
+        drive = Cia402Drive(network, Cia402DriveSettings(node_id=NODE, heartbeat_period_ms=50,
+                                                         heartbeat_timeout_ms=300, tpdo_timeout_syncs=20))
+        drive.open()
+        loop = TickLoop(network, [drive], TICK_S)
+        drive.enable()
+        drive.set_velocity(800.0)
+        loop.run_until(lambda: abs(drive.actual_velocity - 800.0) <= 5.0, 100)
+        other_master.add_node(NODE, packaged_eds("cia402_velocity_drive.eds")).nmt.send_command(NMT_COMMAND["STOP"])
+        loop.run_until(lambda: drive.diagnostics()["lost"] == 1, 15)
+        assert drive.diagnostics()["last_loss_reason"] == "NMT state STOPPED (heartbeat 0x04)"
+        check_back_disabled_then_enabled(sim, drive, loop)  # with no reset_fault()
+    finally:
+        if drive is not None:
+            drive.close()
+        network.close()
 
 
 @pytest.mark.timeout(30)
@@ -112,10 +153,12 @@ def test_one_heartbeat_that_is_not_operational_is_enough(
     loop.run_until(lambda: drive.diagnostics()["lost"] == 1, 5)
     expected = (
         "it sent a boot-up (it restarted)" if state == "BOOT-UP"
-        else f"NMT state {state} (heartbeat 0x{HEARTBEAT_STATE_BYTE[state]:02X})"
+        else f"NMT state {state} (heartbeat 0x{HEARTBEAT_STATE_BYTE[state]:02X}): held until reset"
     )
     assert drive.diagnostics()["last_loss_reason"] == expected
     assert drive.wanted_state is WantedState.DISABLED
+    if state != "BOOT-UP":  # a restart is recovered as before; a change of state waits for the cart
+        drive.reset_fault()
     check_back_disabled_then_enabled(sim, drive, loop)
 
 
