@@ -99,6 +99,65 @@ def watch_battery(
             on_change(False)
 
 
+#: How long after a rising edge of ``reset_faults`` the causes it reset may take to go (a drive
+#: leaving FAULT, a CANopen drive held after another master's STOP being set up again).
+RESET_WINDOW_MS = 2000.0
+
+
+class ProtectiveStop:
+    """The restart rule of machine safety (IEC 60204-1's restart after a stop, ISO 3691-4 for
+    driverless trucks): a protective stop ends only with a deliberate action once its cause is gone.
+
+    Causes are what makes the cart stop for its own safety: a lost or faulted drive, STO, a wheel
+    that does not follow. Limits that lift with their cause (the low-battery speed limit, a stale
+    command) are not causes. Each tick the cart calls :meth:`update` with the causes present now;
+    it answers why the cart is held at zero ("" when it may drive):
+
+    - ``"disabled"`` while ``enabled`` is false;
+    - the causes, while any is present;
+    - once they are all gone, ``"waiting for reset_faults after: <the first cause>"``, until a
+      rising edge of ``reset_faults`` or ``enabled`` switched off and on again. An edge clears the
+      stop when every cause is gone at it or within ``reset_window_ms`` after it (the time the
+      reset it sent to the drives takes to act).
+    """
+
+    def __init__(self, reset_window_ms: float = RESET_WINDOW_MS) -> None:
+        self.reset_window_ms = reset_window_ms
+        #: The first cause of the stop in force; None when there is none.
+        self.latched_by: str | None = None
+        self._causes: list[str] = []
+        self._reset_level = False
+        self._reset_until_ms: float | None = None  # an edge came while a stop was in force
+
+    @property
+    def waiting_for_reset(self) -> bool:
+        """The causes are gone and the stop waits for the deliberate action."""
+        return self.latched_by is not None and not self._causes
+
+    def update(self, causes: Sequence[str], enabled: bool, reset_faults: bool, now_ms: float) -> str:
+        """This tick's verdict (see the class docstring); ``now_ms`` is the loop's clock."""
+        self._causes = list(causes)
+        if self._causes and self.latched_by is None:
+            self.latched_by = self._causes[0]  # a new stop: no earlier edge counts for it
+            self._reset_until_ms = None
+        if reset_faults and not self._reset_level and self.latched_by is not None:
+            self._reset_until_ms = now_ms + self.reset_window_ms
+        self._reset_level = reset_faults
+        if self._causes:
+            return "disabled" if not enabled else "; ".join(self._causes)
+        if self.latched_by is not None and (
+            not enabled or (self._reset_until_ms is not None and now_ms <= self._reset_until_ms)
+        ):
+            self.latched_by = None  # a reset after the cause, or enabled off (and, later, on)
+        if self._reset_until_ms is not None and now_ms > self._reset_until_ms:
+            self._reset_until_ms = None
+        if not enabled:
+            return "disabled"
+        if self.latched_by is not None:
+            return f"waiting for reset_faults after: {self.latched_by}"
+        return ""
+
+
 def stop_and_close(
     drives: Sequence[Drive | None],
     batteries: Iterable[Battery | None] = (),

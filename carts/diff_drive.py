@@ -10,6 +10,8 @@ Loops:
   limited in speed and acceleration, sent to the drives; the wheels' actual speeds become the
   estimated velocity (lower IO). A ``daemon_val`` per wheel stops the cart and toasts when a
   wheel stops following its command; a drive that is lost (offline) or faulted stops the cart.
+  Those are protective stops: once the cause is gone the cart stays at zero until
+  ``reset_faults`` rises or ``enabled`` goes off and on (``carts.common.ProtectiveStop``).
 - ``Battery`` (5 Hz): state of charge and voltage; below ``low_battery_percent`` for
   ``low_battery_delay_ms`` the cart is limited to a crawl until the charge is back above
   ``battery_recovered_percent`` (hysteresis).
@@ -26,6 +28,7 @@ from typing import Any, ClassVar
 
 from carts.common import (
     LOST_STATES,
+    ProtectiveStop,
     battery_diagnostics,
     clamp,
     drive_diagnostics,
@@ -201,6 +204,7 @@ class DiffDriveCart(CartDefinition):
             self.commands_mps = [0.0, 0.0]  # the ramped wheel commands, kept across ticks
             self.last_tick_ms: float | None = None
             self.follow_tripped: dict[str, bool] = {}
+            self.protective_stop = ProtectiveStop()
 
         def operation(self, iteration: int) -> None:
             cart = self.cart
@@ -226,16 +230,15 @@ class DiffDriveCart(CartDefinition):
             self.trigger_if_changed(lambda: tuple(lost), self.on_lost_changed)
             self.switcher_trigger(cart.reset_faults, lambda: [d.reset_fault() for d in drives])
             tripped = [name for name, is_tripped in self.follow_tripped.items() if is_tripped]
-            if not cart.enabled:
-                reason = "disabled"
-            elif lost:
-                reason = "drive lost: " + ", ".join(
-                    f"{drive.name} {drive.state.value}" for drive in drives if drive.name in lost
-                )
-            elif tripped:
-                reason = "not following: " + ", ".join(tripped)
-            else:
-                reason = ""
+            causes = []
+            if lost:
+                causes.append("drive lost: " + ", ".join(
+                    f"{drive.name} {drive.state.value}" for drive in drives if drive.name in lost))
+            if tripped:
+                causes.append("not following: " + ", ".join(tripped))
+            stop = self.protective_stop
+            reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
+            self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
             cart.stop_reason = reason
 
             targets = cart.wheel_targets_mps() if not reason else (0.0, 0.0)
@@ -276,7 +279,7 @@ class DiffDriveCart(CartDefinition):
         def on_follow(self, name: str, agree: bool) -> None:
             self.follow_tripped[name] = not agree
             if agree:
-                self.cart.toast(f"wheel {name} follows again; driving on")
+                self.cart.toast(f"wheel {name} follows again")
             else:
                 self.cart.toast(f"wheel {name} does not follow its command: cart stopped",
                                 level="warning")
@@ -285,7 +288,14 @@ class DiffDriveCart(CartDefinition):
             if lost:
                 self.cart.toast(f"drive lost ({', '.join(lost)}): cart stopped", level="error")
             else:
-                self.cart.toast("all drives back: driving on")
+                self.cart.toast("all drives back")
+
+        def on_waiting_for_reset(self, waiting: bool) -> None:
+            if waiting:
+                self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
+                                "reset_faults rises (or enabled goes off and on)", level="warning")
+            elif self.cart.enabled and self.protective_stop.latched_by is None:
+                self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)
     class Battery(LadderLogic["DiffDriveCart"]):

@@ -8,7 +8,8 @@ cart inherits from).
 
 - ``Control`` (50 Hz): speed command (upper IO) → ramped, limited wheel speed → drive; actual
   speed → lower IO; a ``daemon_val`` stops the cart and toasts when the wheel stops following;
-  a lost or faulted drive stops the cart.
+  a lost or faulted drive stops the cart; after either the cart stays at zero until
+  ``reset_faults`` rises or ``enabled`` goes off and on (``carts.common.ProtectiveStop``).
 - ``Battery`` (5 Hz): state of charge and voltage, low battery with hysteresis (limits speed).
 - ``Diagnostics`` (1 Hz): the drive's state and link error counters as monitor fields.
 """
@@ -20,6 +21,7 @@ from typing import Any, ClassVar
 
 from carts.common import (
     LOST_STATES,
+    ProtectiveStop,
     battery_diagnostics,
     clamp,
     drive_diagnostics,
@@ -113,6 +115,7 @@ class SingleAxisCart(CartDefinition):
             self.command_mps = 0.0
             self.last_tick_ms: float | None = None
             self.follow_tripped = False
+            self.protective_stop = ProtectiveStop()
 
         def operation(self, iteration: int) -> None:
             cart = self.cart
@@ -131,16 +134,17 @@ class SingleAxisCart(CartDefinition):
             state = drive.state
             self.trigger_if_changed(lambda: state in LOST_STATES, self.on_lost_changed)
             self.switcher_trigger(cart.reset_faults, drive.reset_fault)
-            if not cart.enabled:
-                reason = "disabled"
-            elif state in LOST_STATES:
-                reason = f"drive {drive.name} {state.value}"
+            causes = []
+            if state in LOST_STATES:
+                cause = f"drive {drive.name} {state.value}"
                 if drive.fault is not None:
-                    reason += f": {drive.fault.text}"
-            elif self.follow_tripped:
-                reason = "wheel not following its command"
-            else:
-                reason = ""
+                    cause += f": {drive.fault.text}"
+                causes.append(cause)
+            if self.follow_tripped:
+                causes.append("wheel not following its command")
+            stop = self.protective_stop
+            reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
+            self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
             cart.stop_reason = reason
 
             if reason:
@@ -165,7 +169,7 @@ class SingleAxisCart(CartDefinition):
         def on_follow(self, agree: bool) -> None:
             self.follow_tripped = not agree
             if agree:
-                self.cart.toast("wheel follows again; driving on")
+                self.cart.toast("wheel follows again")
             else:
                 self.cart.toast("wheel does not follow its command: cart stopped", level="warning")
 
@@ -174,7 +178,14 @@ class SingleAxisCart(CartDefinition):
             if lost:
                 self.cart.toast(f"drive {drive.name} {drive.state.value}: cart stopped", level="error")
             else:
-                self.cart.toast(f"drive {drive.name} back: driving on")
+                self.cart.toast(f"drive {drive.name} back")
+
+        def on_waiting_for_reset(self, waiting: bool) -> None:
+            if waiting:
+                self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
+                                "reset_faults rises (or enabled goes off and on)", level="warning")
+            elif self.cart.enabled and self.protective_stop.latched_by is None:
+                self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)
     class Battery(LadderLogic["SingleAxisCart"]):

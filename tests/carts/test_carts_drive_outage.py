@@ -65,9 +65,15 @@ def test_modbus_vfd_cart_after_an_outage(modbus_peer, cart_enabled: bool) -> Non
         host.cart.enabled = cart_enabled
         servers.append(SimulatedModbusServer([sim_drive], tcp=("127.0.0.1", port)).start())
         if cart_enabled:
-            # The driver disables the drive on reconnect and the measured speed decays on the
-            # drive's ramp, so for a few ticks before the cart's enable() lands the speed still
-            # reads 0.5 m/s: speed alone is not "driving again".
+            # Back, the drive is held at zero (the restart rule) until the operator's reset.
+            waiting = "waiting for reset_faults after: drive vfd offline"
+            assert wait_for(lambda: host.cart.stop_reason == waiting and host.cart.drive.state is DriveState.ENABLED,
+                            10.0), (host.cart.stop_reason, host.cart.diagnostics())
+            assert wait_for(lambda: abs(host.cart.speed) < 0.01, 10.0), host.cart.speed
+            assert not wait_for(lambda: abs(host.cart.speed) >= 0.01, 0.5)  # and stays there
+            assert sim_drive.setpoint_rpm == 0.0
+            host.cart.reset_faults = True
+            # The measured speed alone is not "driving again": with the drive enabled too.
             driving_again = lambda: (host.cart.drive.state is DriveState.ENABLED  # noqa: E731
                                      and sim_drive.enabled and at_speed(host))
             assert wait_for(driving_again, 10.0), host.cart.diagnostics()
@@ -83,7 +89,7 @@ def test_modbus_vfd_cart_after_an_outage(modbus_peer, cart_enabled: bool) -> Non
 
 
 @pytest.mark.timeout(60)
-def test_serial_drive_cart_drives_again_after_the_controller_was_silent(tmp_path: Path) -> None:
+def test_serial_drive_cart_drives_again_after_the_controller_was_silent_and_a_reset(tmp_path: Path) -> None:
     with PtyPair(tmp_path, "odrive") as pair, SimulatedSerialDrive(pair.device_end) as controller:
         host = CartHost(SerialDriveCart, config={"traction": {"name": "odrive", "port": pair.driver_end}})
         host.start()
@@ -93,6 +99,10 @@ def test_serial_drive_cart_drives_again_after_the_controller_was_silent(tmp_path
             controller.silent = True
             assert wait_for(lambda: host.cart.stop_reason == "drive odrive offline", 3.0), host.cart.stop_reason
             controller.silent = False
+            waiting = "waiting for reset_faults after: drive odrive offline"
+            assert wait_for(lambda: host.cart.stop_reason == waiting, 10.0), host.cart.stop_reason
+            assert not wait_for(lambda: host.cart.stop_reason != waiting, 0.5)  # held at zero
+            host.cart.reset_faults = True
             assert wait_for(lambda: at_speed(host), 10.0), host.cart.diagnostics()
             stats = host.stats()["Control"]
             assert stats.errors == 0 and stats.restarts == 0

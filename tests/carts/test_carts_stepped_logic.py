@@ -40,7 +40,7 @@ def test_speed_ramps_at_the_acceleration_limit_and_settles_on_the_command(host):
     assert host.cart.stop_reason == ""
 
 
-def test_a_wheel_that_stops_following_stops_the_cart_and_toasts_then_recovers(host):
+def test_a_wheel_that_stops_following_stops_the_cart_and_toasts_then_waits_for_the_reset(host):
     host.cart.speed_cmd = 1.0
     host.advance(3000)
     host.cart.drive.stuck = True
@@ -52,10 +52,16 @@ def test_a_wheel_that_stops_following_stops_the_cart_and_toasts_then_recovers(ho
     host.cart.drive.stuck = False
     host.advance(2000)
     assert any("follows again" in toast for toast in host.toasts.recent())
+    # A follow trip is a protective stop: over only with a reset, once the wheel follows again.
+    assert host.cart.stop_reason == "waiting for reset_faults after: wheel not following its command"
+    assert host.cart.drive.velocity_setpoint == 0.0
+    host.cart.reset_faults = True
+    host.advance(2000)
+    assert any(toast == "reset: driving on" for toast in host.toasts.recent())
     assert host.cart.stop_reason == "" and host.cart.speed == pytest.approx(0.2, abs=0.01)
 
 
-def test_a_lost_drive_stops_the_cart_until_it_is_back(host):
+def test_a_lost_drive_stops_the_cart_until_it_is_back_and_reset(host):
     host.cart.speed_cmd = 0.5
     host.advance(2000)
     host.cart.drive.online = False
@@ -65,9 +71,15 @@ def test_a_lost_drive_stops_the_cart_until_it_is_back(host):
     assert any("cart stopped" in toast for toast in host.toasts.recent())
     assert host.cart.drive.losses == 1  # the drive forgot its commands once
     host.cart.drive.online = True
-    # Back DISABLED; the cart's own logic (enabled is true) asks for enable() and ramps from zero.
+    # Back DISABLED; the cart enables it (enabled is true) but holds it at zero until the reset.
     host.advance(2000)
     assert host.cart.drive.wanted_state is WantedState.ENABLED
+    assert host.cart.stop_reason == "waiting for reset_faults after: drive model offline"
+    assert host.cart.speed == 0.0
+    host.cart.enabled = False  # switching enabled off and on is a deliberate restart too
+    host.advance(100)
+    host.cart.enabled = True
+    host.advance(2000)
     assert host.cart.stop_reason == "" and host.cart.speed == pytest.approx(0.5, abs=0.01)
 
 

@@ -12,6 +12,7 @@ from typing import Any, ClassVar
 
 from carts.common import (
     LOST_STATES,
+    ProtectiveStop,
     battery_diagnostics,
     drive_diagnostics,
     stop_and_close,
@@ -132,6 +133,7 @@ class LiftCart(CartDefinition):
         def __init__(self) -> None:
             self.sent_target_m: float | None = None  # the target height last handed to the hoist
             self.sent_floor = -1  # the floor of that target
+            self.protective_stop = ProtectiveStop()  # a lost or faulted hoist: restart by reset only
 
         def operation(self, iteration: int) -> None:
             cart = self.cart
@@ -148,14 +150,12 @@ class LiftCart(CartDefinition):
             self.switcher_trigger(cart.reset_faults, hoist.reset_fault)
 
             wanted_floor = 0 if cart.low_battery else cart.floor_cmd
-            if not cart.enabled:
-                reason = "disabled"
-            elif state in LOST_STATES:
-                reason = f"hoist {state.value}" + (f": {hoist.fault.text}" if hoist.fault else "")
-            elif wanted_floor >= len(lift.floor_heights_m):
+            causes = []
+            if state in LOST_STATES:
+                causes.append(f"hoist {state.value}" + (f": {hoist.fault.text}" if hoist.fault else ""))
+            reason = self.protective_stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
+            if not reason and wanted_floor >= len(lift.floor_heights_m):  # lifts with its cause
                 reason = f"no floor {wanted_floor} (floors 0..{len(lift.floor_heights_m) - 1})"
-            else:
-                reason = ""
             cart.stop_reason = reason
 
             if cart.enabled and state is not DriveState.FAULT:
@@ -184,7 +184,7 @@ class LiftCart(CartDefinition):
             if lost:
                 self.cart.toast(f"hoist {hoist.state.value}: lift stopped", level="error")
             else:
-                self.cart.toast("hoist back: moving on")
+                self.cart.toast("hoist back: reset_faults to move on")
 
         def on_floor_changed(self, floor: int) -> None:
             if floor >= 0:

@@ -66,7 +66,7 @@ def test_a_floor_that_does_not_exist_holds_the_car(host):
     assert host.cart.height_m == 0.0
 
 
-def test_a_lost_hoist_stops_the_lift_and_the_target_is_sent_again(host):
+def test_a_lost_hoist_stops_the_lift_until_a_reset_and_the_target_is_sent_again(host):
     host.cart.floor_cmd = 2
     host.advance(1000)
     host.cart.hoist.online = False  # lost: the drive forgets its target and comes back DISABLED
@@ -76,6 +76,10 @@ def test_a_lost_hoist_stops_the_lift_and_the_target_is_sent_again(host):
     host.advance(1000)
     assert host.cart.height_m == height
     host.cart.hoist.online = True
+    host.advance(3000)  # back, but a protective stop ends only with the operator's reset
+    assert host.cart.stop_reason == "waiting for reset_faults after: hoist offline"
+    assert host.cart.height_m == height
+    host.cart.reset_faults = True
     host.advance(3000)
     assert host.cart.stop_reason == "" and host.cart.floor == 2
     assert "hoist offline: lift stopped" in toasts(host)

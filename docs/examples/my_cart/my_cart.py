@@ -8,6 +8,7 @@ from typing import Any
 
 from carts.common import (
     LOST_STATES,
+    ProtectiveStop,
     drive_diagnostics,
     motor_rpm_to_wheel_mps,
     stop_and_close,
@@ -37,6 +38,7 @@ class MyConfig:
 
 class MyCart(CartDefinition):
     speed_cmd = upper_io(0.0, minimum=-2.0, maximum=2.0, unit="m/s")  # from above
+    reset_faults = upper_io(False)  # a rising edge: the operator's restart after a stop
     speed = lower_io(0.0, unit="m/s")  # from the hardware
     stop_reason = monitor("")  # shown only
 
@@ -60,18 +62,22 @@ class MyCart(CartDefinition):
 
     @use_ladder_logic(interval_ms=20)
     class Control(LadderLogic["MyCart"]):
+        def __init__(self) -> None:
+            self.protective_stop = ProtectiveStop()  # no restart without a person (below)
+
         def operation(self, iteration: int) -> None:
             cart = self.cart
             drive = cart.drive
             wheel = cart.settings.wheel
             drive.read()  # 1. take in feedback (never waits)
-            lost = drive.state in LOST_STATES  # 2. decide
-            cart.stop_reason = f"drive {drive.state.value}" if lost else ""
+            causes = [f"drive {drive.state.value}"] if drive.state in LOST_STATES else []  # 2. decide
+            self.switcher_trigger(cart.reset_faults, drive.reset_fault)
+            cart.stop_reason = self.protective_stop.update(causes, True, cart.reset_faults, self.now_ms)
             if drive.state is DriveState.FAULT:
                 drive.disable()
             else:
                 drive.enable()
-            speed = 0.0 if lost else cart.speed_cmd
+            speed = 0.0 if cart.stop_reason else cart.speed_cmd
             drive.set_velocity(wheel_mps_to_motor_rpm(speed, wheel.radius_m, wheel.gear_ratio))
             drive.write()  # 3. send this tick's commands (never waits)
             cart.speed = motor_rpm_to_wheel_mps(drive.actual_velocity, wheel.radius_m, wheel.gear_ratio)
