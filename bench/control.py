@@ -74,6 +74,10 @@ class CanOpenControl(SimulatorControl):
             node.go_silent()
         elif kind == "resume":
             node.resume(reboot=True)
+        elif kind == "cable_cut":
+            node.cut_cable()
+        elif kind == "cable_restore":
+            node.restore_cable()
         elif kind == "fault":
             node.inject_fault(arguments["code"])
         elif kind == "follow_error":
@@ -96,8 +100,9 @@ class CanOpenControl(SimulatorControl):
         common = {
             "powered": not node.silent,  # the silence fault is a node's power going
             "nmt_state": "POWER_OFF" if node.silent else node.nmt_state,
-            "heartbeat": not (node.silent or node.heartbeat_suppressed),
+            "heartbeat": not (node.off_the_bus or node.heartbeat_suppressed),
             "silent": node.silent,
+            "cable_cut": node.cable_cut,
         }
         if device.kind == "canopen bms":
             return {"state_of_charge": round(node.state_of_charge, 3), "voltage": round(node.voltage, 3), **common}

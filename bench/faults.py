@@ -8,11 +8,12 @@ device kind               faults (arguments)
 ========================  ====================================================================
 ``canopen drive``         ``heartbeat_stop`` / ``heartbeat_resume``, ``emcy`` (code, register),
                           ``fault`` (code), ``nmt_stop`` (state), ``reboot``, ``follow_error``
-                          (offset_rpm) / ``follow_resume``, ``silence`` / ``resume``
+                          (offset_rpm) / ``follow_resume``, ``silence`` / ``resume``,
+                          ``cable_cut`` / ``cable_restore``
 ``canopen bms``           ``state_of_charge`` (percent), ``voltage_sag`` (volts) /
                           ``voltage_restore``, ``silence`` / ``resume``, ``heartbeat_stop`` /
                           ``heartbeat_resume``, ``emcy`` (code, register), ``nmt_stop`` (state),
-                          ``reboot``
+                          ``reboot``, ``cable_cut`` / ``cable_restore``
 ``modbus server``         ``server_down`` / ``server_up``, ``slow`` (ms) / ``slow_end``,
                           ``silence`` / ``silence_end``
 ``modbus drive``          ``fault`` (code), ``stall`` / ``stall_end``, ``exception`` (register,
@@ -109,6 +110,9 @@ _NODE_FAULTS = (
     FaultKind("reboot", "the node restarts: boot-up, PRE-OPERATIONAL, power-on values"),
     FaultKind("silence", "the node's power goes: it answers and sends nothing", ends="resume"),
     FaultKind("resume", "the node's power comes back: it boots afresh"),
+    FaultKind("cable_cut", "the node's CAN cable is cut: powered, it runs on but hears and says nothing "
+                           "(a drive acts on its 0x1016 timeout as its 0x6007 says)", ends="cable_restore"),
+    FaultKind("cable_restore", "the cable is whole again: frames pass, the heartbeat goes on"),
 )
 _BATTERY_FAULTS = (
     FaultKind("state_of_charge", "the state of charge jumps to a value", (Argument("percent", float, range=_PERCENT),)),
@@ -175,8 +179,8 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
 #: Per device kind, the keys of its observed state.
 DEVICE_KEYS: dict[str, tuple[str, ...]] = {
     "canopen drive": ("powered", "enabled", "cia402_state", "nmt_state", "controlword", "commanded_velocity",
-                      "actual_velocity", "fault_code", "heartbeat", "silent", "following"),
-    "canopen bms": ("state_of_charge", "voltage", "powered", "nmt_state", "heartbeat", "silent"),
+                      "actual_velocity", "fault_code", "heartbeat", "silent", "following", "cable_cut"),
+    "canopen bms": ("state_of_charge", "voltage", "powered", "nmt_state", "heartbeat", "silent", "cable_cut"),
     "modbus server": ("up", "silent", "delay_ms"),
     "modbus drive": ("enabled", "commanded_velocity", "actual_velocity", "controlword", "fault_code", "stall",
                      "silent"),

@@ -24,6 +24,17 @@ class Cia402State(enum.Enum):
     FAULT = "fault"
 
 
+class AbortConnectionOption(enum.IntEnum):
+    """0x6007 abort connection option code (CiA 402 part 2): what the drive does when its
+    connection to the controller aborts (a heartbeat consumer timeout, bus-off, NMT leaving
+    OPERATIONAL). Negative values are manufacturer-specific."""
+
+    NO_ACTION = 0
+    FAULT = 1  # "fault signal": to FAULT
+    DISABLE_VOLTAGE = 2  # "disable voltage command": to SWITCH ON DISABLED, the motor free
+    QUICK_STOP = 3  # "quick stop command": brakes on the quick stop ramp, then SWITCH ON DISABLED
+
+
 class Controlword(enum.IntEnum):
     """Controlword commands (the bits that select a transition)."""
 

@@ -172,6 +172,7 @@ INTERPOLATION_TIME_PERIOD = 0x60C2
 TARGET_VELOCITY = 0x60FF
 CONSUMER_HEARTBEAT = 0x1016
 PRODUCER_HEARTBEAT = 0x1017
+ABORT_CONNECTION_OPTION = 0x6007
 CIA402_PROFILE = 402  # the device profile number in the low 16 bits of 0x1000
 REQUIRED_OBJECTS = (CONTROLWORD, STATUSWORD, TARGET_VELOCITY, VELOCITY_ACTUAL, PRODUCER_HEARTBEAT)
 _POSITION_OBJECTS = (CONTROLWORD, STATUSWORD, TARGET_POSITION, POSITION_ACTUAL, MODES_OF_OPERATION, PRODUCER_HEARTBEAT)
@@ -332,6 +333,7 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
         self._watch: Any = None
         self._supervisor: NodeSupervisor | None = None
         self._opened = False
+        self._abort_option_missing_said = False  # said once per drive, not at each recovery
         self._closing = False
         self._online = False
         self._online_since = 0.0
@@ -530,6 +532,12 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
             sdo_download(node, CONSUMER_HEARTBEAT, 1, struct.pack("<I", entry), who)
         elif settings.controller_heartbeat_timeout_ms:
             logger.info("%s: no consumer heartbeat (0x1016) set; the drive will not watch us", who)
+        if ABORT_CONNECTION_OPTION in object_dictionary:
+            sdo_download(node, ABORT_CONNECTION_OPTION, 0, struct.pack("<h", settings.abort_connection_code), who)
+        elif not self._abort_option_missing_said:
+            self._abort_option_missing_said = True
+            logger.warning("%s: its EDS has no 0x6007 (abort connection option code): what the drive does "
+                           "when it stops hearing this controller is its own default", who)
         if self._interpolation is not None and INTERPOLATION_TIME_PERIOD in object_dictionary:
             value, index = self._interpolation
             sdo_download(node, INTERPOLATION_TIME_PERIOD, 1, struct.pack("<B", value), who)

@@ -13,6 +13,7 @@ from typing import ClassVar
 from importlib import resources
 from drivers.base import OperatingMode
 from drivers.canbus import CanBusSettings
+from drivers.canopen.cia402 import AbortConnectionOption
 from drivers.config import ConfigError, Range, setting
 from drivers.units import DriveUnits, UnitsSettingError
 
@@ -237,9 +238,11 @@ class Cia402DriveSettings:
     sdo_tries: int = setting(3, doc="an SDO request unanswered within `sdo_timeout_s` is sent again, this often in all")
     close_timeout_s: float = setting(0.5, unit="s", doc="how long `close()` may take to leave the drive disabled")
     recovery_retry_s: float = setting(1.0, unit="s", doc="a lost drive is set up again at most this often")
+    abort_connection_option: int | str = setting("quick_stop", doc='written to 0x6007 where the EDS has it: what the drive does on its own when it stops hearing this controller (its 0x1016 timeout): `"no_action"` (0), `"fault"` (1), `"disable_voltage"` (2), `"quick_stop"` (3), or a manufacturer-specific value -32768..-1')
 
     def validate(self) -> None:
         _check_node_id("node_id", self.node_id)
+        self.abort_connection_code  # noqa: B018 - raises the _RangeError naming the key
         _check_heartbeat(self.heartbeat_period_ms, self.heartbeat_timeout_ms, minimum_period=1)
         if not 1 <= self.tpdo_timeout_syncs <= MAX_TPDO_TIMEOUT_SYNCS:
             raise _RangeError(
@@ -287,6 +290,19 @@ class Cia402DriveSettings:
             self.units.validate()
         except UnitsSettingError as error:
             raise _RangeError(f"units.{error.key}", str(error)) from None
+
+    @property
+    def abort_connection_code(self) -> int:
+        """The INTEGER16 written to 0x6007; a _RangeError naming the key if the setting is bad."""
+        option = self.abort_connection_option
+        names = {member.name.lower(): int(member) for member in AbortConnectionOption}
+        if isinstance(option, str):
+            if option not in names:
+                raise _RangeError("abort_connection_option", f"must be one of {', '.join(names)} (or -32768..3), got {option!r}")
+            return names[option]
+        if isinstance(option, bool) or not isinstance(option, int) or not -32768 <= option <= 3:
+            raise _RangeError("abort_connection_option", f"must be one of {', '.join(names)} or -32768..3, got {option!r}")
+        return option
 
     @property
     def mode_number(self) -> int:

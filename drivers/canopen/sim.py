@@ -57,6 +57,7 @@ from drivers.canopen.cia402 import (
     STATUSWORD_OF_STATE,
     TARGET_REACHED_BIT,
     VOLTAGE_ENABLED_BIT,
+    AbortConnectionOption,
     Cia402State,
     HomingStatus,
     describe_mode,
@@ -205,6 +206,8 @@ class SimulatedNode:
         self.eds_path = eds_path
         self.network: canopen.Network | None = None
         self.silent = False
+        #: Fault injection: powered, but nothing reaches the node and nothing it sends leaves it.
+        self.cable_cut = False
         self.heartbeat_suppressed = False
         self._lock = threading.RLock()
         self._tpdos: list[_Pdo] = []
@@ -262,8 +265,13 @@ class SimulatedNode:
         self._subscribed.clear()
         self._rpdos.clear()
 
+    @property
+    def off_the_bus(self) -> bool:
+        """Nothing passes between the node and the bus: no power, or a cut cable."""
+        return self.silent or self.cable_cut
+
     def send(self, can_id: int, data: bytes) -> None:
-        if self.silent or self.network is None:
+        if self.off_the_bus or self.network is None:
             return
         try:
             self.network.send_message(can_id, data)
@@ -327,7 +335,7 @@ class SimulatedNode:
             self._heartbeat_period_written = False
             if application:
                 self.reset_application()
-            if self.silent:
+            if self.off_the_bus:
                 return
             self.node.nmt.send_command(NMT_RESET_NODE)  # state INITIALISING, sends the boot-up
             # Straight on to PRE-OPERATIONAL; the first heartbeat follows a little later, as a
@@ -342,13 +350,13 @@ class SimulatedNode:
 
     def _start_heartbeat_after_bootup(self) -> None:
         with self._lock:
-            if self.silent or self.heartbeat_suppressed or self._heartbeat_period_written:
+            if self.off_the_bus or self.heartbeat_suppressed or self._heartbeat_period_written:
                 return
             (period,) = struct.unpack("<H", self.node.get_data(0x1017, 0))
             self.node.nmt.start_heartbeat(period)
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
-        if self.silent or len(data) < 2 or data[1] not in (0, self.node_id):
+        if self.off_the_bus or len(data) < 2 or data[1] not in (0, self.node_id):
             return
         command = data[0]
         if command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
@@ -371,7 +379,7 @@ class SimulatedNode:
     def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
         # Under the lock: a reset on another thread passes through INITIALISING (no SDO there).
         with self._lock:
-            if self.silent or self.nmt_state not in _SPEAKING_STATES:
+            if self.off_the_bus or self.nmt_state not in _SPEAKING_STATES:
                 return  # CiA 301: no SDO in STOPPED (LocalNode alone would answer there too)
             _answer_sdo(self.node, can_id, data, timestamp)
             self._refresh_pdos()  # a PDO parameter written just now is in force at once
@@ -386,6 +394,8 @@ class SimulatedNode:
         """Undo :meth:`stop_heartbeat`."""
         with self._lock:
             self.heartbeat_suppressed = False
+            if self.off_the_bus:
+                return  # it starts when the node is back on the bus
             (period,) = struct.unpack("<H", self.node.get_data(0x1017, 0))
             self.node.nmt.start_heartbeat(period)
 
@@ -403,6 +413,19 @@ class SimulatedNode:
         with self._lock:
             self.silent = True
             self.node.nmt.stop_heartbeat()
+
+    def cut_cable(self) -> None:
+        """Fault injection: the node keeps its power and runs on, but hears and says nothing."""
+        with self._lock:
+            self.cable_cut = True
+            self.node.nmt.stop_heartbeat()
+
+    def restore_cable(self) -> None:
+        """End :meth:`cut_cable`: frames pass again and the heartbeat goes on where it was."""
+        with self._lock:
+            self.cable_cut = False
+            if not self.heartbeat_suppressed:
+                self.resume_heartbeat()
 
     def resume(self, reboot: bool = True) -> None:
         """End :meth:`go_silent`; ``reboot`` boots afresh as a node whose power came back."""
@@ -475,7 +498,7 @@ class SimulatedNode:
 
     def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
         try:
-            if self.silent or self.node.nmt.state != "OPERATIONAL":
+            if self.off_the_bus or self.node.nmt.state != "OPERATIONAL":
                 return
             with self._lock:
                 pdo = self._rpdos.get(can_id)
@@ -524,7 +547,7 @@ class SimulatedNode:
         return b"".join(self._mapped_bytes(pdo, index, subindex, bits) for index, subindex, bits in pdo.entries)
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
-        if self.silent or self.nmt_state not in _SPEAKING_STATES:
+        if self.off_the_bus or self.nmt_state not in _SPEAKING_STATES:
             return  # CiA 301: SYNC is not consumed in STOPPED
         with self._lock:
             self._refresh_pdos()
@@ -549,7 +572,7 @@ class SimulatedNode:
         """Timed work (the model, event-driven TPDOs); called about every 10 ms by the simulation."""
         with self._lock:
             self.advance(now)
-            if self.silent or self.node.nmt.state != "OPERATIONAL":
+            if self.off_the_bus or self.node.nmt.state != "OPERATIONAL":
                 return
             self._refresh_pdos()
             for pdo in self._tpdos:
@@ -678,6 +701,7 @@ class SimulatedCia402Drive(SimulatedNode):
         self.torque = 0
         self.fault_code = None
         self.error_register = 0  # 0x1001
+        self._quick_stop_then_disabled = False  # 0x6007 = 3: SWITCH ON DISABLED once stopped
         self._last_update: float | None = None
         # Cyclic synchronous modes.
         self.missed_targets = 0  # SYNCs in a row without a new target
@@ -876,6 +900,8 @@ class SimulatedCia402Drive(SimulatedNode):
                 self.network.subscribe(0x700 + node, self._on_controller_heartbeat)
 
     def _on_controller_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if self.off_the_bus:
+            return
         self._controller_last_heartbeat = time.monotonic()
         self.controller_heartbeat_received.set()
 
@@ -1202,6 +1228,12 @@ class SimulatedCia402Drive(SimulatedNode):
             self._advance_cyclic_position(now, elapsed)
         else:  # profile / cyclic velocity, no mode during a change, or the power stage off
             self._advance_velocity(elapsed, profile=mode != CYCLIC_VELOCITY_MODE)
+        if self._quick_stop_then_disabled and (
+            self.cia402_state is not Cia402State.QUICK_STOP_ACTIVE or self.velocity == 0
+        ):
+            self._quick_stop_then_disabled = False
+            if self.cia402_state is Cia402State.QUICK_STOP_ACTIVE:
+                self.cia402_state = Cia402State.SWITCH_ON_DISABLED
 
     def advance(self, now: float) -> None:
         with self._lock:
@@ -1231,9 +1263,27 @@ class SimulatedCia402Drive(SimulatedNode):
             and now - last > self._controller_timeout_s
             and self.cia402_state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE)
         ):
-            logger.warning("simulated drive %d: controller heartbeat lost; faulting", self.node_id)
             self._controller_last_heartbeat = None
+            self._abort_connection()
+
+    def _abort_connection(self) -> None:
+        """The controller's heartbeat (0x1016) timed out: CiA 301's EMCY 0x8130, and what
+        0x6007 (abort connection option code) says; negative (manufacturer) values fault."""
+        option = self._object_value(0x6007, int(AbortConnectionOption.FAULT))
+        logger.warning("simulated drive %d: controller heartbeat lost; 0x6007 = %d", self.node_id, option)
+        if option == AbortConnectionOption.FAULT or option < 0:
             self.inject_fault(HEARTBEAT_ERROR, register=0x11)
+            return
+        self.send_emergency(HEARTBEAT_ERROR, 0x11)
+        with self._lock:
+            self.advance(time.monotonic())
+            if option == AbortConnectionOption.DISABLE_VOLTAGE:
+                self.cia402_state = Cia402State.SWITCH_ON_DISABLED
+                self._left_operation_enabled()
+            elif option == AbortConnectionOption.QUICK_STOP:
+                self.cia402_state = Cia402State.QUICK_STOP_ACTIVE
+                self._left_operation_enabled()
+                self._quick_stop_then_disabled = True
 
 
 class SimulatedBms(SimulatedNode):

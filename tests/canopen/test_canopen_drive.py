@@ -239,22 +239,63 @@ def test_close_disables_the_drive_and_stops_its_pdos(simulation, network, open_d
     drive.close()  # idempotent
 
 
-def test_drive_faults_itself_when_the_controller_heartbeat_stops(
-    simulation, network, open_drive
+# CiA 402 part 2, 0x6007 abort connection option code: what the drive does when its connection
+# to the controller aborts (here: the controller's heartbeat stops, watched by 0x1016), and the
+# state it is left in (a drive maker's manual, Bonfiglioli ACTIVE CUBE's CM-CAN: 2 and 3 end in
+# "switch on disabled").
+ABORT_CONNECTION = {
+    "no_action": (0, Cia402State.OPERATION_ENABLED),
+    "fault": (1, Cia402State.FAULT),  # "fault signal"
+    "disable_voltage": (2, Cia402State.SWITCH_ON_DISABLED),  # "disable voltage command"
+    "quick_stop": (3, Cia402State.SWITCH_ON_DISABLED),  # "quick stop command", then disabled
+}
+HEARTBEAT_ERROR = 0x8130  # CiA 301 EMCY "life guard error or heartbeat error"
+
+
+@pytest.mark.parametrize("option", ABORT_CONNECTION)
+def test_the_drive_acts_on_its_own_when_the_controller_heartbeat_stops_as_0x6007_says(
+    simulation, network, open_drive, other_master, option
 ):
+    code, end_state = ABORT_CONNECTION[option]
     sim, drive, loop = enabled_drive(
-        simulation, network, open_drive, controller_heartbeat_timeout_ms=200
+        simulation, network, open_drive, controller_heartbeat_timeout_ms=200, abort_connection_option=option
     )
+    drive.set_velocity(600.0)
+    loop.run_until(lambda: sim.velocity > 500, 100)
+    # What the driver wrote, read back by python canopen's own master.
+    node = other_master.add_node(NODE, "drivers/canopen/data/cia402_velocity_drive.eds")
+    assert node.sdo[0x6007].raw == code
     # CiA 301: a heartbeat consumer watches from the first heartbeat it receives. Open and
     # enable take ~60 ms and the controller beats every 100 ms, so the drive may not have heard
     # one yet (the cause of this test failing now and then): wait for it, then stop beating.
     assert sim.controller_heartbeat_received.wait(2.0), "the drive never heard the controller"
+    emergencies = []
+    node.emcy.add_callback(emergencies.append)
     network._controller_heartbeat.stop()  # the controller "dies" (its heartbeat stops)
     deadline = time.monotonic() + 2.0
-    while sim.cia402_state is not Cia402State.FAULT and time.monotonic() < deadline:
+    while time.monotonic() < deadline and not emergencies:
         time.sleep(0.01)
-    assert sim.cia402_state is Cia402State.FAULT
-    assert sim.fault_code == 0x8130
+    assert [e.code for e in emergencies] == [HEARTBEAT_ERROR]  # CiA 301's heartbeat event, always
+    if code == 0:
+        assert sim.cia402_state is Cia402State.OPERATION_ENABLED and sim.velocity > 500
+        return
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and (sim.cia402_state is not end_state or abs(sim.velocity) > 0.5):
+        sim.advance(time.monotonic())
+        time.sleep(0.01)
+    assert sim.cia402_state is end_state
+    assert abs(sim.velocity) <= 0.5  # stopped: on the quick stop ramp, coasting, or from FAULT
+    if code == 1:
+        assert sim.fault_code == HEARTBEAT_ERROR
+
+
+def test_a_bad_abort_connection_option_is_named():
+    with pytest.raises(ConfigError, match="abort_connection_option: must be one of no_action, fault, "
+                                          "disable_voltage, quick_stop .*got 'brake'"):
+        settings_from_mapping(Cia402DriveSettings, {"node_id": 3, "abort_connection_option": "brake"}, "cart.toml")
+    with pytest.raises(ConfigError, match="abort_connection_option: .*got 4"):
+        settings_from_mapping(Cia402DriveSettings, {"node_id": 3, "abort_connection_option": 4}, "cart.toml")
+    assert Cia402DriveSettings(node_id=3, abort_connection_option=-5).abort_connection_code == -5
 
 
 def test_bus_errors_are_counted_and_never_raised(simulation, network, open_drive):
@@ -324,3 +365,13 @@ def test_an_sdo_request_that_got_no_answer_is_sent_again(simulation, network, op
     simulation.add(ForgetfulDrive(8))
     with pytest.raises(DriverError, match="No SDO response"):
         open_drive(node_id=8, sdo_timeout_s=0.1, sdo_tries=1)
+
+
+def test_a_drive_whose_eds_has_no_0x6007_is_said_once_and_still_runs(simulation, network, open_drive, caplog):
+    with caplog.at_level("WARNING", logger="ladder.drivers.canopen"):
+        sim, drive, loop = enabled_drive(simulation, network, open_drive, eds_path=THIRD_PARTY_EDS)
+        sim.power_on()  # a reboot: the drive is set up again (a recovery)
+        loop.run_until(lambda: drive.diagnostics()["recovered"] == 1, 150)
+    said = [r.getMessage() for r in caplog.records if "0x6007" in r.getMessage()]
+    assert said == [f"{drive.describe()}: its EDS has no 0x6007 (abort connection option code): what the drive "
+                    "does when it stops hearing this controller is its own default"]
