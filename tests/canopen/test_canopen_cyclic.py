@@ -210,13 +210,27 @@ def test_a_sync_period_other_than_cycle_period_ms_is_warned_of_once(simulation, 
     assert drive.diagnostics()["sync_period_ms"] == pytest.approx(40.0, rel=0.25)
 
 
-def test_a_matching_loop_is_not_warned_of(simulation, network, open_drive, caplog):
+def test_a_matching_loop_is_not_warned_of(simulation, network, open_drive, wire, caplog):
     caplog.set_level(logging.WARNING, logger="ladder.drivers.canopen.drive")
     sim, drive, loop = cyclic_drive(simulation, network, open_drive, mode="cyclic_velocity")
+    mark = wire.mark()
     for _ in range(40):
         loop.tick()
         drive.read()
-    assert not [r for r in caplog.records if "SYNC comes every" in r.getMessage()]
+    # What the bus carried, stamped by python-can as each SYNC went out: the truth the warning is held to.
+    sent = [frame.timestamp for frame in wire.since(mark) if frame.arbitration_id == 0x080]
+    intervals = sorted(later - earlier for earlier, later in zip(sent, sent[1:]))
+    carried_s = intervals[len(intervals) // 2]
+    warned = [r.getMessage() for r in caplog.records if "SYNC comes every" in r.getMessage()]
+    print(f"SYNC every {carried_s * 1000:.1f} ms on the bus (median of {len(intervals)}); warnings: {warned}")
+    if abs(carried_s - TICK_S) <= 0.1 * TICK_S:
+        assert not warned  # the loop kept its 20 ms
+    else:
+        # A loaded machine slowed the test's loop itself (seen: 24.9 ms beside the whole suite):
+        # then any warning must name the period the bus really carried.
+        for message in warned:
+            named_ms = float(message.split("SYNC comes every ")[1].split(" ms")[0])
+            assert named_ms == pytest.approx(carried_s * 1000, rel=0.25), message
 
 
 def test_a_lost_cyclic_drive_comes_back_disabled_and_holds_where_it_is(simulation, network, open_drive):
