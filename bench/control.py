@@ -78,6 +78,10 @@ class CanOpenControl(SimulatorControl):
             node.cut_cable()
         elif kind == "cable_restore":
             node.restore_cable()
+        elif kind == "sto":
+            node.open_sto()
+        elif kind == "sto_release":
+            node.close_sto()
         elif kind == "fault":
             node.inject_fault(arguments["code"])
         elif kind == "follow_error":
@@ -115,6 +119,7 @@ class CanOpenControl(SimulatorControl):
             "actual_velocity": round(node.velocity / units, 3),
             "fault_code": int(node.fault_code or 0),
             "following": node.following,
+            "sto": node.sto_open,
             **common,
         }
 

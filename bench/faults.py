@@ -9,7 +9,7 @@ device kind               faults (arguments)
 ``canopen drive``         ``heartbeat_stop`` / ``heartbeat_resume``, ``emcy`` (code, register),
                           ``fault`` (code), ``nmt_stop`` (state), ``reboot``, ``follow_error``
                           (offset_rpm) / ``follow_resume``, ``silence`` / ``resume``,
-                          ``cable_cut`` / ``cable_restore``
+                          ``cable_cut`` / ``cable_restore``, ``sto`` / ``sto_release``
 ``canopen bms``           ``state_of_charge`` (percent), ``voltage_sag`` (volts) /
                           ``voltage_restore``, ``silence`` / ``resume``, ``heartbeat_stop`` /
                           ``heartbeat_resume``, ``emcy`` (code, register), ``nmt_stop`` (state),
@@ -139,6 +139,10 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
                                   "target + offset_rpm when one is given",
                   (Argument("offset_rpm", float, None),), ends="follow_resume"),
         FaultKind("follow_resume", "the drive follows its target exactly again"),
+        FaultKind("sto", "the drive's Safe Torque Off input opens (its e-stop chain breaks): power stage off, "
+                         "FAULT with EMCY 0x8A88 as Maxon EPOS4 drives report it, no enable until released",
+                  ends="sto_release"),
+        FaultKind("sto_release", "the STO input closes again: a fault reset takes"),
     ),
     "canopen bms": _kinds(*_NODE_FAULTS, *_BATTERY_FAULTS),
     "modbus server": _kinds(
@@ -179,7 +183,7 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
 #: Per device kind, the keys of its observed state.
 DEVICE_KEYS: dict[str, tuple[str, ...]] = {
     "canopen drive": ("powered", "enabled", "cia402_state", "nmt_state", "controlword", "commanded_velocity",
-                      "actual_velocity", "fault_code", "heartbeat", "silent", "following", "cable_cut"),
+                      "actual_velocity", "fault_code", "heartbeat", "silent", "following", "cable_cut", "sto"),
     "canopen bms": ("state_of_charge", "voltage", "powered", "nmt_state", "heartbeat", "silent", "cable_cut"),
     "modbus server": ("up", "silent", "delay_ms"),
     "modbus drive": ("enabled", "commanded_velocity", "actual_velocity", "controlword", "fault_code", "stall",

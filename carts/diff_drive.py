@@ -228,6 +228,9 @@ class DiffDriveCart(CartDefinition):
 
             lost = [drive.name for drive in self.lost_drives(drives)]
             self.trigger_if_changed(lambda: tuple(lost), self.on_lost_changed)
+            for drive in drives:  # what a faulted drive says (STO active: drive cannot enable, ...)
+                self.trigger_if_changed(lambda drive=drive: drive.fault.text if drive.fault else "",
+                                        self.on_fault_text, key=("fault", drive.name))
             self.switcher_trigger(cart.reset_faults, lambda: [d.reset_fault() for d in drives])
             tripped = [name for name, is_tripped in self.follow_tripped.items() if is_tripped]
             causes = []
@@ -239,6 +242,7 @@ class DiffDriveCart(CartDefinition):
             stop = self.protective_stop
             reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
             self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
+            self.trigger_if_changed(lambda: stop.latched_by is None, self.on_stop_ended)
             cart.stop_reason = reason
 
             targets = cart.wheel_targets_mps() if not reason else (0.0, 0.0)
@@ -290,11 +294,17 @@ class DiffDriveCart(CartDefinition):
             else:
                 self.cart.toast("all drives back")
 
+        def on_fault_text(self, text: str) -> None:
+            if text:
+                self.cart.toast(text, level="error")
+
         def on_waiting_for_reset(self, waiting: bool) -> None:
             if waiting:
                 self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
                                 "reset_faults rises (or enabled goes off and on)", level="warning")
-            elif self.cart.enabled and self.protective_stop.latched_by is None:
+
+        def on_stop_ended(self, ended: bool) -> None:
+            if ended and self.cart.enabled:
                 self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)

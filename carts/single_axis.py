@@ -133,6 +133,7 @@ class SingleAxisCart(CartDefinition):
 
             state = drive.state
             self.trigger_if_changed(lambda: state in LOST_STATES, self.on_lost_changed)
+            self.trigger_if_changed(lambda: drive.fault.text if drive.fault else "", self.on_fault_text)
             self.switcher_trigger(cart.reset_faults, drive.reset_fault)
             causes = []
             if state in LOST_STATES:
@@ -145,6 +146,7 @@ class SingleAxisCart(CartDefinition):
             stop = self.protective_stop
             reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
             self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
+            self.trigger_if_changed(lambda: stop.latched_by is None, self.on_stop_ended)
             cart.stop_reason = reason
 
             if reason:
@@ -180,11 +182,17 @@ class SingleAxisCart(CartDefinition):
             else:
                 self.cart.toast(f"drive {drive.name} back")
 
+        def on_fault_text(self, text: str) -> None:
+            if text:
+                self.cart.toast(text, level="error")
+
         def on_waiting_for_reset(self, waiting: bool) -> None:
             if waiting:
                 self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
                                 "reset_faults rises (or enabled goes off and on)", level="warning")
-            elif self.cart.enabled and self.protective_stop.latched_by is None:
+
+        def on_stop_ended(self, ended: bool) -> None:
+            if ended and self.cart.enabled:
                 self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)

@@ -764,6 +764,14 @@ class Cia402Drive(ScaledMotion, CommandedDrive):
                 time=now,
                 detail={"node_id": self.settings.node_id},
             )
+        if emergency.code == self.settings.sto_emcy_code:
+            return DriveFault(
+                code=emergency.code,
+                text=f"{self.name}: STO active: drive cannot enable (its Safe Torque Off input is open; "
+                     f"EMCY 0x{emergency.code:04X})",
+                time=emergency.time,
+                detail={"node_id": self.settings.node_id, "error_register": emergency.register, "sto": True},
+            )
         return DriveFault(
             code=emergency.code,
             text=f"{self.name}: EMCY 0x{emergency.code:04X} {emergency.text}",

@@ -210,6 +210,7 @@ class Cia402DriveSettings:
         "rpdo_number": Range(1, 4), "tpdo_number": Range(1, 4), "boot_timeout_s": Range(0, minimum_exclusive=True),
         "sdo_timeout_s": Range(0, minimum_exclusive=True), "sdo_tries": Range(1, 10),
         "close_timeout_s": Range(0, minimum_exclusive=True), "recovery_retry_s": Range(0, minimum_exclusive=True),
+        "sto_emcy_code": Range(1, 0xFFFF),
     }
 
     node_id: int = setting(doc="the drive's CANopen node id")
@@ -238,6 +239,7 @@ class Cia402DriveSettings:
     sdo_tries: int = setting(3, doc="an SDO request unanswered within `sdo_timeout_s` is sent again, this often in all")
     close_timeout_s: float = setting(0.5, unit="s", doc="how long `close()` may take to leave the drive disabled")
     recovery_retry_s: float = setting(1.0, unit="s", doc="a lost drive is set up again at most this often")
+    sto_emcy_code: int | None = setting(0x8A88, doc="the EMCY code with which the drive reports Safe Torque Off (its maker's: 0x8A88 is Maxon EPOS4's STO error); the driver then says `STO active: drive cannot enable`; absent: told apart from no other fault")
     abort_connection_option: int | str = setting("quick_stop", doc='written to 0x6007 where the EDS has it: what the drive does on its own when it stops hearing this controller (its 0x1016 timeout): `"no_action"` (0), `"fault"` (1), `"disable_voltage"` (2), `"quick_stop"` (3), or a manufacturer-specific value -32768..-1')
 
     def validate(self) -> None:

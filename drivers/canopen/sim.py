@@ -78,6 +78,10 @@ logger = logging.getLogger("ladder.drivers.canopen.sim")
 BOOTUP_TO_HEARTBEAT_S = 0.01
 # EMCY error codes (CiA 301 / CiA 402 part 2, as CANopenNode's CO_402_ErrorCodes.h lists them).
 HEARTBEAT_ERROR = 0x8130  # "life guard error or heartbeat error"
+#: Maxon EPOS4's EMCY for Safe Torque Off (its firmware specification's "STO error"): the STO
+#: input opened while the power stage was on, or an enable was asked with it open.
+STO_ERROR = 0x8A88
+_POWER_STAGE_ON = (Cia402State.SWITCHED_ON, Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE)
 FOLLOWING_ERROR = 0x8611  # "following error"
 SYNC_CONTROLLER_ERROR = 0x8700  # "sync controller"
 # SDO abort codes (CiA 301).
@@ -670,6 +674,8 @@ class SimulatedCia402Drive(SimulatedNode):
         #: Fault injection: while True a fault reset leaves the drive in FAULT (its cause, an
         #: overtemperature say, is still there).
         self.fault_cause_present = False
+        #: Fault injection: the STO input is open (its e-stop chain broken): no torque, no enable.
+        self.sto_open = False
         self.follow_offset = 0.0
         self.following = True
         self.fault_code: int | None = None
@@ -745,6 +751,21 @@ class SimulatedCia402Drive(SimulatedNode):
             if not reboot and self.silent:
                 self.cia402_state = Cia402State.SWITCH_ON_DISABLED  # its own initialisation done
             super().resume(reboot)
+
+    def open_sto(self) -> None:
+        """Fault injection: the Safe Torque Off input opens, as Maxon EPOS4 drives report it: the
+        power stage goes off at once (the motor coasts); FAULT with EMCY 0x8A88 if it was on,
+        and again on any enable while the input is open; a fault reset does not take until then."""
+        with self._lock:
+            self.sto_open = True
+            power_stage_on = self.cia402_state in _POWER_STAGE_ON
+        if power_stage_on:
+            self.inject_fault(STO_ERROR, register=0x01)
+
+    def close_sto(self) -> None:
+        """End :meth:`open_sto`: a fault reset takes again, and the drive may be enabled."""
+        with self._lock:
+            self.sto_open = False
 
     def inject_fault(self, code: int = 0x2310, register: int = 0x03, data: bytes = b"") -> None:
         """Go to FAULT (via FAULT REACTION) and send an EMCY with ``code`` (default overcurrent)."""
@@ -861,8 +882,13 @@ class SimulatedCia402Drive(SimulatedNode):
                     self.setpoint_acknowledged = False
                 old_state = self.cia402_state
                 new_state = transition(old_state, value, previous, reset_on_level=not self.fault_reset_needs_edge)
-                if old_state is Cia402State.FAULT and self.fault_cause_present:
+                if old_state is Cia402State.FAULT and (self.fault_cause_present or self.sto_open):
                     new_state = old_state  # the cause is still there: a reset does not take
+                if self.sto_open and new_state in _POWER_STAGE_ON and old_state not in _POWER_STAGE_ON:
+                    sto_refused = True  # switching on with STO open: EPOS4's STO error
+                    new_state = old_state
+                else:
+                    sto_refused = False
                 if old_state is Cia402State.FAULT and new_state is not Cia402State.FAULT:
                     self.fault_code = None
                     self.error_register = 0
@@ -875,6 +901,8 @@ class SimulatedCia402Drive(SimulatedNode):
                     self._left_operation_enabled()
                 if self.mode == HOMING_MODE and not self.mode_changing:
                     self._homing_controlword(now, value, previous)
+            if sto_refused:
+                self.inject_fault(STO_ERROR, register=0x01)
         elif index == 0x60FF:
             self.target_velocity = value
         elif index == 0x607A:
