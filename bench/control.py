@@ -163,6 +163,10 @@ class ModbusControl(SimulatorControl):
                 peer.stall = True
             elif kind == "stall_end":
                 peer.stall = False
+            elif kind == "sto":
+                peer.open_sto()
+            elif kind == "sto_release":
+                peer.close_sto()
             elif kind == "exception":
                 peer.raise_exception(arguments["register"], arguments["code"])
             elif kind == "exception_end":
@@ -195,6 +199,7 @@ class ModbusControl(SimulatorControl):
                 "fault_code": int(peer.fault_code),
                 "stall": peer.stall,
                 "silent": peer.silent,
+                "sto": peer.sto_open,
             }
 
     def stop(self) -> None:

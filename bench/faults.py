@@ -17,7 +17,8 @@ device kind               faults (arguments)
 ``modbus server``         ``server_down`` / ``server_up``, ``slow`` (ms) / ``slow_end``,
                           ``silence`` / ``silence_end``
 ``modbus drive``          ``fault`` (code), ``stall`` / ``stall_end``, ``exception`` (register,
-                          code) / ``exception_end``, ``silence`` / ``silence_end``
+                          code) / ``exception_end``, ``silence`` / ``silence_end``, ``sto`` /
+                          ``sto_release``
 ``modbus bms``            ``state_of_charge`` (percent), ``voltage_sag`` (volts) /
                           ``voltage_restore``, ``exception`` (register, code) /
                           ``exception_end``, ``silence`` / ``silence_end``
@@ -158,6 +159,10 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
                   (Argument("code", int, range=Range(1, 0xFFFF)),)),
         FaultKind("stall", "the motor stops following its setpoint (a blocked motor)", ends="stall_end"),
         FaultKind("stall_end", "the motor follows again"),
+        FaultKind("sto", "the drive's Safe Torque Off input opens (its e-stop chain breaks): power stage off, "
+                         "tripped with fault 0x5091 as ABB ACS580 / ACS880 drives report it (or the map's "
+                         "sto_fault_code), no start until released", ends="sto_release"),
+        FaultKind("sto_release", "the STO input closes again: a fault reset takes"),
         *_MODBUS_STATION_FAULTS,
     ),
     "modbus bms": _kinds(*_BATTERY_FAULTS, *_MODBUS_STATION_FAULTS),
@@ -187,7 +192,7 @@ DEVICE_KEYS: dict[str, tuple[str, ...]] = {
     "canopen bms": ("state_of_charge", "voltage", "powered", "nmt_state", "heartbeat", "silent", "cable_cut"),
     "modbus server": ("up", "silent", "delay_ms"),
     "modbus drive": ("enabled", "commanded_velocity", "actual_velocity", "controlword", "fault_code", "stall",
-                     "silent"),
+                     "silent", "sto"),
     "modbus bms": ("state_of_charge", "voltage", "silent"),
     "serial controller": ("connected", "garbage", "silent", "requests", "error_replies"),
     "serial axis": ("enabled", "axis_state", "commanded_velocity", "actual_velocity", "error"),

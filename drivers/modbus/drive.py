@@ -273,7 +273,12 @@ class ModbusDrive(CommandedDrive):
                 text = self._fault_texts.get(
                     feedback.fault_code, f"drive fault code {feedback.fault_code:#06x}"
                 )
-                self._fault = DriveFault(feedback.fault_code, text, time.monotonic())
+                detail: dict[str, object] = {}
+                if feedback.fault_code == registers.sto_fault_code:
+                    text = (f"{self.name}: STO active: drive cannot enable (its Safe Torque Off input is open; "
+                            f"fault code {feedback.fault_code:#06x})")
+                    detail["sto"] = True
+                self._fault = DriveFault(feedback.fault_code, text, time.monotonic(), detail=detail)
                 logger.warning("%s: fault %s: %s", self.name, feedback.fault_code, text)
             return
         self._fault = None

@@ -233,7 +233,7 @@ class DriveRegisterMap:
             "control_enable_bit", "control_quick_stop_bit", "control_fault_reset_bit",
             "status_enabled_bit", "status_quick_stop_bit", "status_fault_bit",
         )
-    }
+    } | {"sto_fault_code": Range(1, 0xFFFF)}
 
     control: RegisterSpec = setting(RegisterSpec(address=0, writable=True), doc="the control word (its bits below), written every exchange; a writable holding register")
     setpoint: RegisterSpec = setting(RegisterSpec(address=1, signed=True, writable=True), doc="the velocity setpoint, scaled to rpm, written every exchange; a writable holding register; right after `control`, both go in one write (function 16)")
@@ -247,6 +247,7 @@ class DriveRegisterMap:
     status_quick_stop_bit: int = setting(2, doc="set in the status word: the drive is in quick stop (QUICK_STOP, before the enabled bit)")
     status_fault_bit: int = setting(3, doc="set in the status word: the drive has a fault (FAULT, before every other bit), its code in `fault_code`")
     fault_texts: dict[str, str] = setting(factory=dict, doc='fault code to the text a person reads, e.g. `{ "0x2310" = "overcurrent" }`; the codes are strings (TOML keys are), decimal or hexadecimal with `0x`')
+    sto_fault_code: int | None = setting(None, doc="the fault code with which the drive reports Safe Torque Off (its maker's: 0x5091 on ABB ACS580 / ACS880); the driver then says `STO active: drive cannot enable`; absent: told apart from no other fault")
 
     def validate(self) -> None:
         for name in ("control", "setpoint"):

@@ -18,6 +18,11 @@ Behaviour of the drive:
   the map → 0x02 (illegal data address); a write to a read-only register → 0x02 (pymodbus's
   read-only convention); a setpoint beyond ``max_rpm`` → 0x03 (illegal data value);
   ``device_failure`` set → 0x04;
+- Safe Torque Off as ABB ACS580 / ACS880 drives report it (their firmware manuals' fault 5091
+  "Safe torque off"): :meth:`SimulatedDrive.open_sto` takes the power stage off at once (the
+  motor coasts) and trips with fault code 0x5091 (or the map's ``sto_fault_code``) if it was
+  running, and again on any enable while the input is open; a fault reset does not take until
+  :meth:`SimulatedDrive.close_sto`;
 - fault injection: :meth:`SimulatedDrive.inject_fault`, ``stall``; on any peer
   :meth:`~_Peer.raise_exception` (an exception code for requests touching a named register) and
   ``silent`` (that station answers nothing; on TCP its gateway answers 0x0B), on a BMS
@@ -69,6 +74,8 @@ from drivers.sim_commands import ArgumentParser, command_number, number_in, serv
 logger = logging.getLogger("ladder.drivers.modbus.sim")
 
 COMM_TIMEOUT_FAULT = 0x7500
+#: ABB ACS580 / ACS880 fault 5091 "Safe torque off" (ABB drives show fault codes in hexadecimal).
+STO_FAULT = 0x5091
 _HOLDING_CODES = {3, 6, 16, 22, 23}
 
 #: The function codes the simulated peers implement: read holding registers (3), read input
@@ -238,6 +245,8 @@ class SimulatedDrive(_Peer):
         self.actual_rpm = 0.0
         self.fault_code = 0
         self.stall = False
+        #: Fault injection: the Safe Torque Off input is open (its e-stop chain broken).
+        self.sto_open = False
         self.writes = 0
         self.fault_resets = 0
         self.control_words: deque[int] = deque(maxlen=1024)
@@ -253,9 +262,29 @@ class SimulatedDrive(_Peer):
             self.fault_code = code
 
     @property
+    def sto_fault_code(self) -> int:
+        """The fault code this drive trips with on Safe Torque Off."""
+        return self.register_map.sto_fault_code or STO_FAULT
+
+    def open_sto(self) -> None:
+        """Fault injection: the STO input opens: power stage off, tripped if it was on."""
+        with self.lock:
+            self._step()
+            if self.enabled:
+                self.fault_code = self.sto_fault_code
+            self.sto_open = True
+
+    def close_sto(self) -> None:
+        """End :meth:`open_sto`: a fault reset takes again."""
+        with self.lock:
+            self._step()
+            self.sto_open = False
+
+    @property
     def enabled(self) -> bool:
-        """Power stage on (enable bit set and no fault)."""
-        return self._bit(self.control, self.register_map.control_enable_bit) and not self.fault_code
+        """Power stage on (enable bit set, no fault, STO closed)."""
+        return (self._bit(self.control, self.register_map.control_enable_bit) and not self.fault_code
+                and not self.sto_open)
 
     def _step(self) -> None:
         now = self._clock()
@@ -268,6 +297,8 @@ class SimulatedDrive(_Peer):
         quick_stop = self._bit(self.control, self.register_map.control_quick_stop_bit)
         if self.enabled and not quick_stop and not self.stall:
             target, rate = self.setpoint_rpm, dynamics.acceleration_rpm_s
+        elif self.sto_open:
+            target, rate = 0.0, dynamics.acceleration_rpm_s  # no torque: it runs down as disabled
         elif self.fault_code or quick_stop or self.stall:
             target, rate = 0.0, dynamics.quick_stop_rpm_s
         else:
@@ -302,8 +333,12 @@ class SimulatedDrive(_Peer):
             control = self.registers["control"].decode_raw(words["control"])
             reset_bit = self.register_map.control_fault_reset_bit
             if self._bit(control, reset_bit) and not self._bit(self.control, reset_bit):
-                self.fault_code = 0
+                if not self.sto_open:  # with the STO input open the trip stays
+                    self.fault_code = 0
                 self.fault_resets += 1
+            enable_bit = self.register_map.control_enable_bit
+            if self.sto_open and self._bit(control, enable_bit) and not self.fault_code:
+                self.fault_code = self.sto_fault_code  # a start with STO open trips
             self.control = control
             self.control_words.append(control)
         self._last_write = self._clock()
