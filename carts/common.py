@@ -69,8 +69,9 @@ def watch_battery(
     toasted (a warning) and ``on_change(True)`` called; when it recovers, ``recovered_toast`` and
     ``on_change(False)``. The texts are ``str.format`` templates of ``state_of_charge`` (percent):
     say there what the cart does about it ("speed limited"), since only the cart knows. A
-    battery silent for 2 s is toasted, once per outage. Helper state is the loop's own, so
-    several carts may share this function.
+    battery silent for 2 s is toasted, once per outage; while it is not reporting its charge and
+    voltage are unknown (None), and ``low_battery`` stays as it was. Helper state is the loop's
+    own, so several carts may share this function.
     """
     cart = loop.cart
     if battery is None:
@@ -81,6 +82,7 @@ def watch_battery(
         not battery.online, 2000, lambda: cart.toast("battery not reporting", level="warning")
     )
     if not battery.online:
+        cart.state_of_charge = cart.battery_voltage = None  # unknown is not zero
         return
     cart.state_of_charge = battery.state_of_charge
     cart.battery_voltage = battery.voltage
@@ -207,6 +209,6 @@ def battery_diagnostics(battery: Battery) -> dict[str, Any]:
     """A battery's diagnostics with a ``state`` (online / offline) and its measurements."""
     values = dict(battery.diagnostics())
     values.setdefault("state", "online" if battery.online else "offline")
-    values.setdefault("state_of_charge", battery.state_of_charge)
-    values.setdefault("voltage", battery.voltage)
+    values.setdefault("state_of_charge", battery.state_of_charge if battery.online else None)
+    values.setdefault("voltage", battery.voltage if battery.online else None)
     return values

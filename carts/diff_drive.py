@@ -272,9 +272,15 @@ class DiffDriveCart(CartDefinition):
                 drive.write()
             cart.network.send_sync()
 
-            cart.left_wheel_mps, cart.right_wheel_mps = actual_mps
-            cart.linear_velocity = (actual_mps[0] + actual_mps[1]) / 2.0
-            cart.angular_velocity = (actual_mps[1] - actual_mps[0]) / geometry.track_width_m
+            # A wheel whose drive is offline has no speed reading: unknown (None), not zero.
+            left_mps, right_mps = (None if drive.state is DriveState.OFFLINE else mps
+                                   for drive, mps in zip(drives, actual_mps))
+            cart.left_wheel_mps, cart.right_wheel_mps = left_mps, right_mps
+            if left_mps is None or right_mps is None:
+                cart.linear_velocity = cart.angular_velocity = None
+            else:
+                cart.linear_velocity = (left_mps + right_mps) / 2.0
+                cart.angular_velocity = (right_mps - left_mps) / geometry.track_width_m
 
         def lost_drives(self, drives: tuple[Cia402Drive, ...]) -> list[Cia402Drive]:
             """The drives not doing what the cart asks (offline or faulted): the cart stops for them."""

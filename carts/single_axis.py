@@ -166,7 +166,8 @@ class SingleAxisCart(CartDefinition):
             self.daemon_val(expected, actual_mps, traction.follow_tolerance_mps, traction.follow_timeout_ms,
                             self.on_follow)
             drive.write()
-            cart.speed = actual_mps
+            # An offline drive has no speed reading: unknown (None), not zero.
+            cart.speed = None if state is DriveState.OFFLINE else actual_mps
 
         def on_follow(self, agree: bool) -> None:
             self.follow_tripped = not agree

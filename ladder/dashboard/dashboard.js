@@ -79,7 +79,8 @@ function element(tag, attributes = {}, ...children) {
 }
 
 function formatNumber(value, digits = 3) {
-  if (typeof value !== "number") return value === null || value === undefined ? "–" : String(value);
+  // null: unknown (a lower IO field whose device is lost), never shown as 0
+  if (typeof value !== "number") return value === null || value === undefined ? "—" : String(value);
   if (Number.isInteger(value)) return String(value);
   const size = Math.abs(value);
   if (size >= 1000) return value.toFixed(0);

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from ladder.errors import LadderError
-from ladder.fields import fields_of
+from ladder.fields import FieldKind, fields_of
 from ladder.plugins import RECORDER_GROUP, load_registered, registered
 from ladder.recording.files import PartFiles, Rotation
 from ladder.recording.mcapfile import McapStream, compact_json
@@ -223,8 +223,11 @@ def fields_schema(cart_class: type) -> dict[str, Any]:
     properties = {}
     for item in fields_of(cart_class):
         text = item.description or item.kind.value
+        json_type = _json_type(item.default)
+        if item.kind is FieldKind.LOWER_IO and isinstance(json_type, str):
+            json_type = [json_type, "null"]  # null: unknown, its device lost
         properties[item.name] = {
-            "type": _json_type(item.default),
+            "type": json_type,
             "description": f"{text} [{item.unit}]" if item.unit else text,
             "x-ladder-kind": item.kind.value,
             "x-ladder-unit": item.unit,

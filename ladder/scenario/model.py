@@ -34,7 +34,9 @@ Expectations (see :mod:`ladder.scenario.expectations` for how each is judged):
 
 - ``field = NAME`` / ``device = "SIM:DEVICE", key = KEY``: compared with ``equals`` (numbers
   within ``tolerance``), ``not_equals``, ``at_least``, ``at_most``, ``above``, ``below``,
-  ``matches`` (a regular expression, for text); ``within_s = W`` (holds at some time within W
+  ``matches`` (a regular expression, for text); ``equals = "unknown"`` holds while the value is
+  unknown (None: a lower IO field whose device is lost), ``not_equals = "unknown"`` while it is
+  known (a text that reads "unknown" is matched with ``matches``); ``within_s = W`` (holds at some time within W
   seconds of the step), ``throughout_s = D`` (holds all through D seconds from the step) or
   ``until_s = T`` (all through, up to T seconds after the loops started); ``after_s`` moves the
   window's start later than the step.
@@ -74,6 +76,19 @@ SCENARIO_KEYS = ("name", "cart", "config", "duration_s", "seed", "plot", "sample
 STEP_KEYS = ("at_s", "name", "set", "fault", "expect")
 FAULT_KEYS = ("simulator", "device", "kind", "for_s")
 COMPARISONS = ("equals", "not_equals", "at_least", "at_most", "above", "below", "matches")
+#: The operand of ``equals`` / ``not_equals`` that stands for an unknown value (None in Python,
+#: null in JSON): TOML has no null.
+UNKNOWN = "unknown"
+
+
+class _Unknown:
+    """The operand :data:`UNKNOWN` once read: equal to None only."""
+
+    def __repr__(self) -> str:
+        return UNKNOWN
+
+
+UNKNOWN_VALUE = _Unknown()
 TIMING_KEYS = ("within_s", "throughout_s", "until_s", "after_s")
 #: Loop statistics an expectation may name: the LoopStats counters, and ``<distribution>_<stat>``.
 LOOP_COUNTERS = ("ticks", "overruns", "skipped", "restarts", "errors", "stalls", "state")
@@ -103,7 +118,9 @@ class Comparison:
             return isinstance(value, str) and re.search(operand, value) is not None
         numeric = _is_number(value) and _is_number(operand)
         if self.operator in ("equals", "not_equals"):
-            if numeric:
+            if operand is UNKNOWN_VALUE:
+                equal = value is None
+            elif numeric:
                 equal = abs(float(value) - float(operand)) <= self.tolerance
             else:
                 equal = type(value) is type(operand) and value == operand
@@ -130,6 +147,8 @@ def _is_number(value: Any) -> bool:
 
 
 def _shown(value: Any) -> str:
+    if value is UNKNOWN_VALUE:
+        return UNKNOWN
     if isinstance(value, float):
         return f"{value:g}"
     if isinstance(value, str):
@@ -658,8 +677,10 @@ class _StepContext:
                     raise reader.error(f"{where}.matches", f"not a regular expression: {error}") from None
             elif operator in ("equals", "not_equals"):
                 if not isinstance(operand, (int, float, str, bool)):
-                    raise reader.error(f"{where}.{operator}", f"expected a number, text or boolean, got "
-                                                              f"{short_repr(operand)}")
+                    raise reader.error(f"{where}.{operator}", f"expected a number, text, boolean or "
+                                                              f"\"{UNKNOWN}\", got {short_repr(operand)}")
+                if operand == UNKNOWN:
+                    operand = UNKNOWN_VALUE
             elif not _is_number(operand):
                 raise reader.error(f"{where}.{operator}", f"expected a number, got {short_repr(operand)}")
             found.append(Comparison(operator, operand, tolerance))

@@ -18,6 +18,7 @@ tick timing) get a panel of their own.
 
 from __future__ import annotations
 
+import math
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -70,7 +71,7 @@ def chosen_series(scenario: Scenario) -> list[str]:
 def panel_of(series: str, samples: list[tuple[float, Any]], units: Mapping[str, str]) -> str | None:
     """Which panel a series goes in: by field unit, device key, loop timing, or "states" for
     booleans; None for text (not drawn)."""
-    values = [value for _, value in samples]
+    values = [value for _, value in samples if value is not None]  # None: unknown, a gap
     if values and all(isinstance(value, bool) for value in values):
         return "states (true / false)"
     if not values or not all(isinstance(value, (int, float)) for value in values):
@@ -154,14 +155,15 @@ def draw_timeline(
             for row, series in enumerate(series_names):
                 samples = timeline.series.get(series, [])
                 times = [t for t, _ in samples]
-                values = [row + (0.7 if value else 0.0) for _, value in samples]
+                values = [math.nan if value is None else row + (0.7 if value else 0.0) for _, value in samples]
                 axis.step(times, values, where="post", linewidth=1.4, label=series)
             axis.set_yticks([row + 0.35 for row in range(len(series_names))], series_names, fontsize=7)
             axis.set_ylim(-0.3, len(series_names) + 0.1)
         else:
             for series in series_names:
                 samples = timeline.series.get(series, [])
-                axis.step([t for t, _ in samples], [v for _, v in samples], where="post", linewidth=1.3, label=series)
+                values = [math.nan if value is None else value for _, value in samples]  # a gap where unknown
+                axis.step([t for t, _ in samples], values, where="post", linewidth=1.3, label=series)
             axis.legend(loc="upper right", fontsize=7, ncol=2, framealpha=0.85)
             axis.grid(alpha=0.25)
         axis.set_ylabel(textwrap.fill(name, 16), fontsize=8)

@@ -226,3 +226,16 @@ def test_state_endpoint_reads_without_a_token(stepped, http) -> None:
     assert state["cart"] == "DashboardCart"
     assert state["sample"]["fields"]["v_cmd"] == host.cart.v_cmd
     assert state["sample"]["loops"][0]["ticks"] == host.stats()["Control"].ticks
+
+
+def test_an_unknown_field_is_null_in_the_api_and_absent_from_the_metrics(stepped, http) -> None:
+    """A lower IO field whose device is lost reads None: null in JSON (never NaN, which is no
+    JSON), no sample in /metrics (Prometheus: absent, not zero)."""
+    host, server = stepped
+    host.cart.battery_v = None
+    status, state, _ = http(server.url + "api/state")
+    assert status == 200
+    assert state["sample"]["fields"]["battery_v"] is None
+    status, text, _ = http(server.url + "metrics")
+    assert status == 200
+    assert 'field="v_est"' in text and 'field="battery_v"' not in text

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import sys
 import textwrap
@@ -63,6 +64,23 @@ def test_a_recorded_scenario_reads_back_as_the_timeline_the_scenario_judged(tmp_
     assert len(recorded_velocity) == len(judged_velocity)
     assert [value for _, value in recorded_velocity] == [value for _, value in judged_velocity]
     assert data.run["scenario"] == "left heartbeat lost, recorded" and data.run["command"] == "scenario"
+    # While the drive was lost its wheel's speed was unknown: null in the file (the schema says a
+    # lower IO field may be), None read back, the same samples the scenario judged.
+    recorded_left = [value for _, value in data.timeline.series["left_wheel_mps"]]
+    assert None in recorded_left and any(isinstance(value, float) for value in recorded_left)
+    assert recorded_left == [value for _, value in judged.series["left_wheel_mps"]]
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "lost.mcap", "rb") as file:
+        reader = make_reader(file)
+        schemas = {channel.topic: reader.get_summary().schemas[channel.schema_id]
+                   for channel in reader.get_summary().channels.values()}
+        fields_topic = next(topic for topic in schemas if "field" in topic)
+        field_schema = json.loads(schemas[fields_topic].data)
+    assert field_schema["properties"]["left_wheel_mps"]["type"] == ["number", "null"]
+    assert field_schema["properties"]["linear_velocity_cmd"]["type"] == "number"  # upper IO: always known
+    raw_samples = [message for _, message in mcap_messages(tmp_path / "lost.mcap")[fields_topic]]
+    assert any(message.get("left_wheel_mps", 0.0) is None for message in raw_samples)
 
     picture = run_ladder("plot", tmp_path / "lost.mcap", "-o", tmp_path / "lost.png")
     assert picture.returncode == 0, picture

@@ -153,3 +153,29 @@ def test_every_loop_with_a_star_fails_on_the_first_that_breaks_it():
 def test_an_expectation_of_a_step_that_never_ran_fails():
     result = judge(value_expectation("within", 1.0, Comparison("equals", 0)), timeline(step_times={}))
     assert not result.passed and result.reason == "the step never ran"
+
+
+def test_unknown_is_a_value_of_its_own_not_zero():
+    """``equals = "unknown"``: a lower IO field whose device is lost reads None."""
+    from ladder.scenario.model import UNKNOWN_VALUE
+
+    unknown, known = Comparison("equals", UNKNOWN_VALUE), Comparison("not_equals", UNKNOWN_VALUE)
+    assert unknown.holds(None) and not known.holds(None)
+    for value in (0, 0.0, False, "", "unknown"):
+        assert not unknown.holds(value) and known.holds(value)
+    for operator in ("equals", "at_most", "at_least", "below", "above"):
+        assert not Comparison(operator, 0).holds(None)  # an unknown speed is not a speed of zero
+    assert Comparison("not_equals", 0).holds(None)
+    assert unknown.describe() == "== unknown"
+
+
+def test_a_series_unknown_for_a_while_is_judged_on_its_samples():
+    line = timeline()
+    for index, value in enumerate([0.5, 0.5, None, None, None, 0.0, 0.0]):
+        line.add_sample("linear_velocity", 1.8 + index * 0.2, value)
+    from ladder.scenario.model import UNKNOWN_VALUE
+
+    became_unknown = judge(value_expectation("within", 1.0, Comparison("equals", UNKNOWN_VALUE)), line)
+    assert became_unknown.passed and became_unknown.seen_at_s == pytest.approx(2.2)
+    zero_throughout = judge(value_expectation("throughout", 1.0, Comparison("equals", 0, 0.01), after_s=0.3), line)
+    assert not zero_throughout.passed and zero_throughout.seen is None  # unknown from 2.2 s: not zero

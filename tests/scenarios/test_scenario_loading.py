@@ -175,3 +175,25 @@ def test_every_reference_scenario_loads():
     for path in scenarios:
         scenario = load_scenario(path)
         assert scenario.expectations and scenario.duration_s <= 10, path
+
+
+def test_unknown_is_read_as_the_unknown_value_and_takes_no_tolerance(write_scenario):
+    from ladder.scenario.model import UNKNOWN_VALUE
+
+    path = write_scenario("""
+        [[step]]
+        at_s = 1
+        expect = [
+            { field = "linear_velocity", equals = "unknown", within_s = 1 },
+            { field = "linear_velocity", not_equals = "unknown", throughout_s = 1 },
+        ]
+    """)
+    expectations = load_scenario(path).steps[0].expect
+    assert [(c.operator, c.operand) for e in expectations for c in e.comparisons] == [
+        ("equals", UNKNOWN_VALUE), ("not_equals", UNKNOWN_VALUE)]
+    message = refused(write_scenario, """
+        [[step]]
+        at_s = 1
+        expect = { field = "linear_velocity", equals = "unknown", tolerance = 0.1, within_s = 1 }
+    """)
+    assert "step 1.expect.tolerance: applies to equals / not_equals with a number only" in message
