@@ -52,6 +52,16 @@ def network(channel: str) -> Iterator[CanOpenNetwork]:
 
 
 @pytest.fixture
+def master(channel: str) -> Iterator[canopen.Network]:
+    """python canopen's own master on the test channel: the independent peer of the drive tests."""
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    yield network
+    network.sync.stop()
+    network.disconnect()
+
+
+@pytest.fixture
 def other_master(channel: str) -> Iterator[canopen.Network]:
     """Someone else on the bus: python canopen's own master on a network of its own."""
     other = canopen.Network()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
 
 import canopen
 import pytest
@@ -26,14 +25,6 @@ SYNC_PERIOD_S = 0.02  # BaseNode402 waits 0.2 s at most for a TPDO: SYNC must co
 # machine the drive shares the process with the master, so they are given more room.
 LOAD_MARGIN = 5 * FACTOR
 
-
-@pytest.fixture
-def master(channel: str) -> Iterator[canopen.Network]:
-    network = canopen.Network()
-    network.connect(interface="virtual", channel=channel)
-    yield network
-    network.sync.stop()
-    network.disconnect()
 
 
 def wait_until(condition, timeout: float, what: str) -> None:

@@ -6,7 +6,6 @@ state of charge jump and voltage sag reach the master's SDO reads."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import canopen
 import pytest
@@ -20,13 +19,6 @@ FACTOR = time_factor()
 DRIVE_NODE = 4
 BMS_NODE = 12
 
-
-@pytest.fixture
-def master(channel: str) -> Iterator[canopen.Network]:
-    network = canopen.Network()
-    network.connect(interface="virtual", channel=channel)
-    yield network
-    network.disconnect()
 
 
 def heartbeat_state(node: canopen.RemoteNode, wanted: str, timeout_s: float) -> str:

@@ -17,7 +17,6 @@ The drive side is read by python canopen's own master; the driver side checks th
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 
 import canopen
 import pytest
@@ -39,13 +38,6 @@ FAULT_MASK = 0x004F
 SWITCH_ON_DISABLED_STATUS = 0x0040
 OPERATION_ENABLED_STATUS = 0x0027
 
-
-@pytest.fixture
-def master(channel: str) -> Iterator[canopen.Network]:
-    network = canopen.Network()
-    network.connect(interface="virtual", channel=channel)
-    yield network
-    network.disconnect()
 
 
 def _remote(master: canopen.Network) -> canopen.RemoteNode:
