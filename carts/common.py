@@ -160,6 +160,38 @@ class ProtectiveStop:
         return ""
 
 
+def toast_protective_stop(loop: LadderLogic[Any], stop: ProtectiveStop) -> None:
+    """Toasts the course of ``stop`` from a loop's tick: a warning once its causes are gone and it
+    waits for the deliberate action, and "reset: driving on" when that ends it on an enabled cart."""
+    cart = loop.cart
+
+    def on_waiting_for_reset(waiting: bool) -> None:
+        if waiting:
+            cart.toast(f"cause gone ({stop.latched_by}): held at zero until reset_faults rises "
+                       "(or enabled goes off and on)", level="warning")
+
+    def on_stop_ended(ended: bool) -> None:
+        if ended and cart.enabled:
+            cart.toast("reset: driving on")
+
+    loop.trigger_if_changed(lambda: stop.waiting_for_reset, on_waiting_for_reset)
+    loop.trigger_if_changed(lambda: stop.latched_by is None, on_stop_ended)
+
+
+def toast_fault_texts(loop: LadderLogic[Any], drives: Iterable[Drive]) -> None:
+    """Toasts, from a loop's tick, what each drive's fault says when it changes (an error):
+    "STO active: drive cannot enable", a fault code's text, ..."""
+    cart = loop.cart
+
+    def on_fault_text(text: str) -> None:
+        if text:
+            cart.toast(text, level="error")
+
+    for drive in drives:
+        loop.trigger_if_changed(lambda drive=drive: drive.fault.text if drive.fault else "",
+                                on_fault_text, key=("fault text", drive.name))
+
+
 def stop_and_close(
     drives: Sequence[Drive | None],
     batteries: Iterable[Battery | None] = (),

@@ -35,6 +35,8 @@ from carts.common import (
     motor_rpm_to_wheel_mps,
     ramp,
     stop_and_close,
+    toast_fault_texts,
+    toast_protective_stop,
     watch_battery,
     wheel_mps_to_motor_rpm,
 )
@@ -228,9 +230,7 @@ class DiffDriveCart(CartDefinition):
 
             lost = [drive.name for drive in self.lost_drives(drives)]
             self.trigger_if_changed(lambda: tuple(lost), self.on_lost_changed)
-            for drive in drives:  # what a faulted drive says (STO active: drive cannot enable, ...)
-                self.trigger_if_changed(lambda drive=drive: drive.fault.text if drive.fault else "",
-                                        self.on_fault_text, key=("fault", drive.name))
+            toast_fault_texts(self, drives)  # STO active: drive cannot enable, ...
             self.switcher_trigger(cart.reset_faults, lambda: [d.reset_fault() for d in drives])
             tripped = [name for name, is_tripped in self.follow_tripped.items() if is_tripped]
             causes = []
@@ -241,8 +241,7 @@ class DiffDriveCart(CartDefinition):
                 causes.append("not following: " + ", ".join(tripped))
             stop = self.protective_stop
             reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
-            self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
-            self.trigger_if_changed(lambda: stop.latched_by is None, self.on_stop_ended)
+            toast_protective_stop(self, stop)
             cart.stop_reason = reason
 
             targets = cart.wheel_targets_mps() if not reason else (0.0, 0.0)
@@ -299,19 +298,6 @@ class DiffDriveCart(CartDefinition):
                 self.cart.toast(f"drive lost ({', '.join(lost)}): cart stopped", level="error")
             else:
                 self.cart.toast("all drives back")
-
-        def on_fault_text(self, text: str) -> None:
-            if text:
-                self.cart.toast(text, level="error")
-
-        def on_waiting_for_reset(self, waiting: bool) -> None:
-            if waiting:
-                self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
-                                "reset_faults rises (or enabled goes off and on)", level="warning")
-
-        def on_stop_ended(self, ended: bool) -> None:
-            if ended and self.cart.enabled:
-                self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)
     class Battery(LadderLogic["DiffDriveCart"]):

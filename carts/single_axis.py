@@ -28,6 +28,8 @@ from carts.common import (
     motor_rpm_to_wheel_mps,
     ramp,
     stop_and_close,
+    toast_fault_texts,
+    toast_protective_stop,
     watch_battery,
     wheel_mps_to_motor_rpm,
 )
@@ -133,7 +135,7 @@ class SingleAxisCart(CartDefinition):
 
             state = drive.state
             self.trigger_if_changed(lambda: state in LOST_STATES, self.on_lost_changed)
-            self.trigger_if_changed(lambda: drive.fault.text if drive.fault else "", self.on_fault_text)
+            toast_fault_texts(self, (drive,))  # STO active: drive cannot enable, ...
             self.switcher_trigger(cart.reset_faults, drive.reset_fault)
             causes = []
             if state in LOST_STATES:
@@ -145,8 +147,7 @@ class SingleAxisCart(CartDefinition):
                 causes.append("wheel not following its command")
             stop = self.protective_stop
             reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
-            self.trigger_if_changed(lambda: stop.waiting_for_reset, self.on_waiting_for_reset)
-            self.trigger_if_changed(lambda: stop.latched_by is None, self.on_stop_ended)
+            toast_protective_stop(self, stop)
             cart.stop_reason = reason
 
             if reason:
@@ -182,19 +183,6 @@ class SingleAxisCart(CartDefinition):
                 self.cart.toast(f"drive {drive.name} {drive.state.value}: cart stopped", level="error")
             else:
                 self.cart.toast(f"drive {drive.name} back")
-
-        def on_fault_text(self, text: str) -> None:
-            if text:
-                self.cart.toast(text, level="error")
-
-        def on_waiting_for_reset(self, waiting: bool) -> None:
-            if waiting:
-                self.cart.toast(f"cause gone ({self.protective_stop.latched_by}): held at zero until "
-                                "reset_faults rises (or enabled goes off and on)", level="warning")
-
-        def on_stop_ended(self, ended: bool) -> None:
-            if ended and self.cart.enabled:
-                self.cart.toast("reset: driving on")
 
     @use_ladder_logic(interval_ms=200)
     class Battery(LadderLogic["SingleAxisCart"]):
