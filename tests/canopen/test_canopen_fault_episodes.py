@@ -22,6 +22,10 @@ NODE = 5
 EXCESS_TEMPERATURE_DEVICE = 0x4210  # CiA 301 error code table: temperature, device
 TEMPERATURE_AND_GENERIC = 0x09  # error register: bit 0 generic error, bit 3 temperature
 ERROR_RESET = 0x0000
+# A flood of EMCY frames keeps the simulated drive's heartbeat thread from the GIL: beside the
+# whole suite and a CPU hog it was silent for 716 ms, which the tests' usual 300 ms would call
+# a lost drive. These tests judge the log of the flood, not loss detection.
+FLOODED_HEARTBEAT_TIMEOUT_MS = 5000
 
 
 def emcy(code: int, register: int) -> can.Message:
@@ -36,7 +40,7 @@ def canopen_records(caplog):
 @pytest.mark.timeout(30)
 def test_two_thousand_emcy_frames_give_two_log_records(simulation, network, open_drive, raw_bus, caplog):
     simulation.add(SimulatedCia402Drive(NODE))
-    drive = open_drive(node_id=NODE)
+    drive = open_drive(node_id=NODE, heartbeat_timeout_ms=FLOODED_HEARTBEAT_TIMEOUT_MS)
     loop = TickLoop(network, [drive])
     drive.enable()
     loop.run_until(lambda: drive.state is DriveState.ENABLED, 15)
@@ -60,7 +64,7 @@ def test_two_thousand_emcy_frames_give_two_log_records(simulation, network, open
 @pytest.mark.timeout(30)
 def test_a_fault_episode_ends_when_the_drive_leaves_fault(simulation, network, open_drive, raw_bus, caplog):
     sim = simulation.add(SimulatedCia402Drive(NODE))
-    drive = open_drive(node_id=NODE)
+    drive = open_drive(node_id=NODE, heartbeat_timeout_ms=FLOODED_HEARTBEAT_TIMEOUT_MS)
     loop = TickLoop(network, [drive])
     drive.enable()
     loop.run_until(lambda: drive.state is DriveState.ENABLED, 15)

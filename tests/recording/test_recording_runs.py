@@ -65,10 +65,13 @@ def test_a_recorded_scenario_reads_back_as_the_timeline_the_scenario_judged(tmp_
     assert [value for _, value in recorded_velocity] == [value for _, value in judged_velocity]
     assert data.run["scenario"] == "left heartbeat lost, recorded" and data.run["command"] == "scenario"
     # While the drive was lost its wheel's speed was unknown: null in the file (the schema says a
-    # lower IO field may be), None read back, the same samples the scenario judged.
-    recorded_left = [value for _, value in data.timeline.series["left_wheel_mps"]]
-    assert None in recorded_left and any(isinstance(value, float) for value in recorded_left)
-    assert recorded_left == [value for _, value in judged.series["left_wheel_mps"]]
+    # lower IO field may be), None read back, and only while the drive was lost (the recorder
+    # samples fields on its own clock, so its samples are not the scenario's).
+    (lost,) = data.timeline.fault_spans()
+    for series in (data.timeline.series["left_wheel_mps"], judged.series["left_wheel_mps"]):
+        unknown_at = [time for time, value in series if value is None]
+        assert unknown_at and any(isinstance(value, float) for _, value in series)
+        assert lost.start <= min(unknown_at) and max(unknown_at) <= lost.end + 1.0, (unknown_at, lost)
     from mcap.reader import make_reader
 
     with open(tmp_path / "lost.mcap", "rb") as file:
