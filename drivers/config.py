@@ -138,6 +138,16 @@ def _accepts(annotation: Any, value: Any) -> bool:
     return True
 
 
+def _optional_dataclass(annotation: Any) -> type | None:
+    """The dataclass of a ``Settings | None`` annotation, else None."""
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return None
+    arms = [arm for arm in typing.get_args(annotation) if arm is not type(None)]
+    if len(arms) == 1 and isinstance(arms[0], type) and dataclasses.is_dataclass(arms[0]):
+        return arms[0]
+    return None
+
+
 def _is_float_setting(annotation: Any) -> bool:
     """``float`` or ``float | None``: a setting whose whole numbers are read as floats."""
     union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
@@ -233,6 +243,11 @@ def settings_from_mapping(
         value = mapping[name]
         if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
             values[name] = settings_from_mapping(annotation, value, f"{where}.{name}")
+            continue
+        optional = _optional_dataclass(annotation)
+        if optional is not None and isinstance(value, Mapping):
+            # ``Settings | None``: a table gives the settings; absent, the default (often None).
+            values[name] = settings_from_mapping(optional, value, f"{where}.{name}")
             continue
         if not _accepts(annotation, value):
             raise ConfigError(

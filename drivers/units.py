@@ -3,7 +3,7 @@
 A drive counts in its own units: position counts and motor rpm. :class:`DriveUnits` says how
 those relate to the motion of what it moves (encoder counts a motor turn, the gear, a wheel or a
 screw, the direction), and :class:`ScaledMotion`, mixed into a drive, offers its commands and
-readings in metres, radians, m/s and rad/s of the output, so a cart never multiplies raw counts.
+readings in metres, radians (positions also in degrees), m/s and rad/s of the output, so a cart never multiplies raw counts.
 The CiA 402 driver and the model drive of stepped tests share this one implementation, so a cart
 tested on the model converts exactly as it will on the bus.
 """
@@ -150,6 +150,11 @@ class ScaledMotion:
         value = finite_number(radians, self._who, "target position")
         self.set_target_position(round(value / per_count))
 
+    def set_target_position_deg(self, degrees: float) -> None:
+        """``set_target_position`` with the output's angle in degrees."""
+        value = finite_number(degrees, self._who, "target position")
+        self.set_target_position_rad(math.radians(value))
+
     def set_target_position_m(self, metres: float) -> None:
         """``set_target_position`` with the output's travel in metres."""
         per_radian = self._metres_per_radian_needed("set_target_position_m()")
@@ -161,6 +166,11 @@ class ScaledMotion:
     def actual_position_rad(self) -> float:
         """``actual_position`` as the output's angle in radians."""
         return self.actual_position * self._radians_per_count_needed("actual_position_rad")
+
+    @property
+    def actual_position_deg(self) -> float:
+        """``actual_position`` as the output's angle in degrees."""
+        return math.degrees(self.actual_position_rad)
 
     @property
     def actual_position_m(self) -> float:

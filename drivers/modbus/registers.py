@@ -281,6 +281,92 @@ class DriveRegisterMap:
 
 
 @dataclass(frozen=True)
+class ServoRegisterMap:
+    """Where a position servo keeps its control word, target and actual position, profile and status.
+
+    Positions are the drive's position counts (``scale``: counts per raw register count, 1 for
+    most drives); the drive's ``units`` table turns them into degrees, radians or metres. The
+    profile registers, where the map has them, take counts per second and per second squared.
+    A status bit given as absent (``homing_required_bit``, ...) is one the drive does not have:
+    the driver then reads that flag as unknown (None), never as false.
+    """
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        name: Range(0, 15) for name in (
+            "control_enable_bit", "control_quick_stop_bit", "control_fault_reset_bit",
+            "status_enabled_bit", "status_quick_stop_bit", "status_fault_bit", "status_in_position_bit",
+            "status_following_error_bit", "status_homing_required_bit", "status_homed_bit",
+            "status_positive_limit_bit", "status_negative_limit_bit",
+        )
+    }
+
+    control: RegisterSpec = setting(RegisterSpec(address=0, writable=True), doc="the control word (its bits below), written every exchange; a writable holding register")
+    target: RegisterSpec = setting(RegisterSpec(address=1, width=32, signed=True, writable=True), doc="the position setpoint in position counts, written every exchange while the drive is enabled (else the actual position: it holds where it is); a writable holding register")
+    profile_velocity: RegisterSpec | None = setting(None, doc="the profile velocity in counts/s, written when it changes; a writable holding register; absent: the drive keeps its own")
+    profile_acceleration: RegisterSpec | None = setting(None, doc="the profile acceleration (and deceleration) in counts/s², written when it changes; a writable holding register; absent: the drive keeps its own")
+    actual_position: RegisterSpec = setting(RegisterSpec(address=10, width=32, signed=True), doc="the actual position in position counts")
+    status: RegisterSpec = setting(RegisterSpec(address=12), doc="the status word (its bits below)")
+    fault_code: RegisterSpec = setting(RegisterSpec(address=13), doc="the fault code, shown with its `fault_texts` text while the status word's fault bit is set")
+    actual_velocity: RegisterSpec | None = setting(None, doc="the actual motor speed, scaled to rpm; absent: `actual_velocity` is refused (a position drive need not report it)")
+    control_enable_bit: int = setting(0, doc="set in the control word while the drive is wanted enabled, and in a quick stop")
+    control_quick_stop_bit: int = setting(2, doc="set in the control word (with the enable bit) for a quick stop")
+    control_fault_reset_bit: int = setting(7, doc="a fault reset writes a control word with only this bit set; the next word clears it (an edge)")
+    status_enabled_bit: int = setting(0, doc="set: the power stage is on and the axis follows its target")
+    status_quick_stop_bit: int = setting(2, doc="set: the drive is in quick stop")
+    status_fault_bit: int = setting(3, doc="set: the drive has a fault (FAULT, before every other bit), its code in `fault_code`")
+    status_in_position_bit: int = setting(4, doc="set: the axis stands at its target, within the drive's position window")
+    status_following_error_bit: int = setting(5, doc="set: the axis lags its profile by more than the drive's following-error window")
+    status_homing_required_bit: int | None = setting(None, doc="set: the drive's position is not referenced (homing required); absent: the drive has no such bit")
+    status_homed_bit: int | None = setting(None, doc="set: homing done, the position is referenced; absent: the drive has no such bit")
+    status_positive_limit_bit: int | None = setting(None, doc="set: the positive limit switch is active (the drive moves only away from it); absent: no such input")
+    status_negative_limit_bit: int | None = setting(None, doc="set: the negative limit switch is active; absent: no such input")
+    fault_texts: dict[str, str] = setting(factory=dict, doc='fault code to the text a person reads, e.g. `{ "0x8611" = "following error" }`; the codes are strings (TOML keys are), decimal or hexadecimal with `0x`')
+
+    def validate(self) -> None:
+        for name in ("control", "target", "profile_velocity", "profile_acceleration"):
+            spec: RegisterSpec | None = getattr(self, name)
+            if spec is not None and (spec.table != "holding" or not spec.writable):
+                raise ValueError(f"{name}: must be a writable holding register")
+        control_bits = [self.control_enable_bit, self.control_quick_stop_bit, self.control_fault_reset_bit]
+        if len(set(control_bits)) != len(control_bits):
+            raise ValueError(f"control bits: enable, quick stop and fault reset need bits of their own, got {control_bits}")
+        status_bits = {name: getattr(self, name) for name in self.RANGES if name.startswith("status_")}
+        taken: dict[int, str] = {}
+        for name, bit in status_bits.items():
+            if bit is None:
+                continue
+            if bit in taken:
+                raise _bit_error(name, f"bit {bit} is {taken[bit]}'s too")
+            taken[bit] = name
+        self.fault_text_by_code()
+        check_no_overlap(self.named_registers())
+
+    def fault_text_by_code(self) -> dict[int, str]:
+        """``fault_texts`` keyed by integer code; ValueError naming a key that is not a number."""
+        return DriveRegisterMap.fault_text_by_code(self)  # type: ignore[arg-type]
+
+    def named_registers(self) -> dict[str, RegisterSpec]:
+        """The map's registers by name (those the map has)."""
+        registers = {
+            "control": self.control,
+            "target": self.target,
+            "profile_velocity": self.profile_velocity,
+            "profile_acceleration": self.profile_acceleration,
+            "actual_position": self.actual_position,
+            "status": self.status,
+            "fault_code": self.fault_code,
+            "actual_velocity": self.actual_velocity,
+        }
+        return {name: spec for name, spec in registers.items() if spec is not None}
+
+
+def _bit_error(key: str, message: str) -> ValueError:
+    error = ValueError(message)
+    error.key = key  # type: ignore[attr-defined]  # named in the ConfigError
+    return error
+
+
+@dataclass(frozen=True)
 class BatteryRegisterMap:
     """Where a BMS keeps state of charge (%), voltage (V), current (A, + = discharging), temperature (°C)."""
 
@@ -355,7 +441,7 @@ def plan_reads(
     return spans
 
 
-MapT = TypeVar("MapT", DriveRegisterMap, BatteryRegisterMap)
+MapT = TypeVar("MapT", DriveRegisterMap, ServoRegisterMap, BatteryRegisterMap)
 
 
 def register_map_from_config(config: Mapping[str, Any], table: str, map_type: type[MapT], where: str) -> MapT:
