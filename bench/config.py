@@ -92,13 +92,18 @@ class ModbusSimulatorSettings:
     baudrate: int = _key(115200, unit="bit/s", doc="the RTU line speed")
     drive_id: int | None = _key(
         None, doc="unit id (1..247) of the simulated velocity drive. Absent: unit 1, unless the entry "
-                  "gives `bms_id` and no `drive_table`, which simulates a BMS alone",
+                  "gives `bms_id` or a servo and no `drive_table`, which simulates those alone",
     )
     bms_id: int | None = _key(None, doc="unit id (1..247) of the simulated BMS; absent: no BMS")
     drive_table: str | None = _key(None, doc="the cart table whose `registers` map the simulated drive "
                                              "uses; absent: the default `DriveRegisterMap`")
     bms_table: str | None = _key(None, doc="the cart table whose `registers` map the simulated BMS "
                                            "uses; absent: the default `BatteryRegisterMap`")
+    servo_id: int | None = _key(None, doc="unit id (1..247) of a simulated position servo (device `servo`); "
+                                          "absent: unit 3 when `servo_table` is given, else no servo")
+    servo_table: str | None = _key(None, doc="the cart table whose `registers` map the simulated servo uses "
+                                             "(and whose `units` its observed angles); absent: the default "
+                                             "`ServoRegisterMap`")
     acceleration_rpm_s: float = _key(3000.0, unit="rpm/s", doc="the drive's ramp toward its setpoint")
     bms_state_of_charge: float = _key(90.0, unit="%", doc="the BMS's charge at start")
     bms_time_scale: float = _key(1.0, doc="how many times faster than real time the pack discharges")
@@ -109,15 +114,27 @@ class ModbusSimulatorSettings:
 
     @property
     def simulated_drive_id(self) -> int | None:
-        """The simulated drive's unit id, or None when this simulator holds a BMS alone."""
+        """The simulated drive's unit id, or None when this simulator holds a BMS or a servo alone."""
         if self.drive_id is not None:
             return self.drive_id
-        if self.bms_id is not None and self.drive_table is None:
+        if (self.bms_id is not None or self.simulated_servo_id is not None) and self.drive_table is None:
             return None
         return 1
 
+    @property
+    def simulated_servo_id(self) -> int | None:
+        """The simulated servo's unit id, or None when this simulator holds none."""
+        if self.servo_id is not None:
+            return self.servo_id
+        return 3 if self.servo_table is not None else None
+
     def validate(self) -> None:
-        for key in ("drive_id", "bms_id"):
+        servo = self.simulated_servo_id
+        if servo is not None and servo in (self.simulated_drive_id, self.bms_id):
+            raise _setting_error("servo_id", f"the servo would share unit {servo} with the "
+                                             f"{'drive' if servo == self.simulated_drive_id else 'BMS'}: "
+                                             "give it a unit id of its own")
+        for key in ("drive_id", "bms_id", "servo_id"):
             unit = getattr(self, key)
             if unit is not None and not 1 <= unit <= 247:
                 raise _setting_error(key, f"a simulated station's unit id is 1..247, got {unit}")
@@ -227,7 +244,7 @@ def read_bench_settings(
         simulator = settings_from_mapping(settings_type, entry, where)
         if isinstance(simulator, CanOpenSimulatorSettings):
             CanBusSettings.from_mapping(simulator.bus, f"{where}.bus")
-        for key in ("drive_table", "bms_table"):
+        for key in ("drive_table", "bms_table", "servo_table"):
             named = getattr(simulator, key, None)
             if cart_config is not None and named is not None and not isinstance(cart_config.get(named), Mapping):
                 raise ConfigError(where, key, f"names cart table [{named}], which the config does not have")
@@ -313,6 +330,7 @@ def _simulated_devices() -> list[str]:
 
     from drivers.canopen.settings import DRIVE_EDS, packaged_eds
     from drivers.canopen.sim import SimulatedBms, SimulatedCia402Drive
+    from drivers.modbus.position_sim import ServoDynamics
     from drivers.modbus.sim import DriveDynamics, SimulatedBattery
 
     drive = {name: parameter.default
@@ -325,6 +343,7 @@ def _simulated_devices() -> list[str]:
     canopen_pack = SimulatedBms(1)
     modbus_pack = SimulatedBattery()
     dynamics = DriveDynamics()
+    servo = ServoDynamics()
     curve = ", ".join(f"{percent:g} % {volts:g} V" for percent, volts in modbus_pack.OPEN_CIRCUIT_CURVE)
     return [
         f"- **CiA 402 drive** (`canopen`, `drives`), with the packaged EDS `{DRIVE_EDS}`. Units are "
@@ -353,6 +372,15 @@ def _simulated_devices() -> list[str]:
         f"(disabled, it coasts down at that rate; quick stop brakes at {dynamics.quick_stop_rpm_s:g} "
         f"rpm/s); a setpoint beyond {dynamics.max_rpm:g} rpm is refused with exception 0x03; no write "
         f"for {dynamics.watchdog_s:g} s while enabled faults it (code 0x7500, as real VFDs do).",
+        f"- **Modbus servo** (`modbus`, `servo_id` / `servo_table`): a position servo that follows its "
+        f"target on a trapezoidal profile (the profile registers where the map has them, else "
+        f"{servo.profile_velocity_counts_s:g} counts/s and {servo.profile_acceleration_counts_s2:g} counts/s²); "
+        f"in position within {servo.position_window:g} counts of the target once the profile is done; "
+        f"quick stop brakes at {servo.quick_stop_counts_s2:g} counts/s²; disabled or faulted it holds where it "
+        f"stands (never drifts back to 0); a following error trips it once the profile leads the axis by "
+        f"{servo.following_error_window:g} counts (fault 0x8611); no write for {servo.watchdog_s:g} s while "
+        f"enabled faults it (0x7500); a profile velocity above {servo.max_velocity_counts_s:g} counts/s is "
+        "refused with exception 0x03.",
         f"- **Modbus BMS** (`modbus`): {modbus_pack.cells} cells, {modbus_pack.capacity_ah:g} Ah, a "
         f"constant load of {modbus_pack.load_a:g} A. Coulomb counting between accesses, scaled by "
         f"`bms_time_scale`: {100 * modbus_pack.load_a / modbus_pack.capacity_ah:g} % an hour at 1. "

@@ -155,6 +155,22 @@ class ModbusControl(SimulatorControl):
                 self.server.silent = True
             elif kind == "silence_end":
                 self.server.silent = False
+        elif target.kind == "modbus servo":
+            servo = self.peers[target.name]
+            if kind == "fault":
+                servo.inject_fault(arguments["code"])
+            elif kind == "stall":
+                servo.stall = True
+            elif kind == "stall_end":
+                servo.stall = False
+            elif kind == "following_error":
+                servo.block_load()
+            elif kind == "limit":
+                servo.close_limit(arguments["side"])
+            elif kind == "limit_end":
+                servo.open_limit(arguments["side"])
+            else:
+                self._station_fault(servo, kind, arguments)
         else:
             peer = self.peers[target.name]
             if kind == "fault":
@@ -167,14 +183,8 @@ class ModbusControl(SimulatorControl):
                 peer.open_sto()
             elif kind == "sto_release":
                 peer.close_sto()
-            elif kind == "exception":
-                peer.raise_exception(arguments["register"], arguments["code"])
-            elif kind == "exception_end":
-                peer.clear_exception(arguments["register"])
-            elif kind == "silence":
-                peer.silent = True
-            elif kind == "silence_end":
-                peer.silent = False
+            elif kind in ("exception", "exception_end", "silence", "silence_end"):
+                self._station_fault(peer, kind, arguments)
             elif kind == "state_of_charge":
                 peer.set_state_of_charge(arguments["percent"])
             elif kind == "voltage_sag":
@@ -182,7 +192,38 @@ class ModbusControl(SimulatorControl):
             elif kind == "voltage_restore":
                 peer.voltage_sag_v = 0.0
 
+    @staticmethod
+    def _station_fault(peer: Any, kind: str, arguments: Mapping[str, Any]) -> None:
+        if kind == "exception":
+            peer.raise_exception(arguments["register"], arguments["code"])
+        elif kind == "exception_end":
+            peer.clear_exception(arguments["register"])
+        elif kind == "silence":
+            peer.silent = True
+        elif kind == "silence_end":
+            peer.silent = False
+
     def _observe(self, device: Device) -> dict[str, Any]:
+        if device.kind == "modbus servo":
+            servo = self.peers[device.name]
+            per_count = device.detail.get("degrees_per_count")
+            with servo.lock:
+                servo.values()  # the model advanced to now
+                return {
+                    "enabled": servo.enabled,
+                    "target": round(servo.target),
+                    "position": round(servo.position),
+                    "target_deg": None if per_count is None else round(servo.target * per_count, 3),
+                    "position_deg": None if per_count is None else round(servo.position * per_count, 3),
+                    "in_position": servo.in_position,
+                    "following_error": servo.following_error,
+                    "limit_positive": servo.limit_active("positive"),
+                    "limit_negative": servo.limit_active("negative"),
+                    "controlword": int(servo.control),
+                    "fault_code": int(servo.fault_code),
+                    "stall": servo.stall,
+                    "silent": servo.silent,
+                }
         if device.kind == "modbus server":
             return {"up": self.up, "silent": self.server.silent, "delay_ms": self.server.delay_s * 1000.0}
         peer = self.peers[device.name]

@@ -19,6 +19,9 @@ device kind               faults (arguments)
 ``modbus drive``          ``fault`` (code), ``stall`` / ``stall_end``, ``exception`` (register,
                           code) / ``exception_end``, ``silence`` / ``silence_end``, ``sto`` /
                           ``sto_release``
+``modbus servo``          ``fault`` (code), ``stall`` / ``stall_end``, ``following_error``,
+                          ``limit`` (side) / ``limit_end``, ``exception`` (register, code) /
+                          ``exception_end``, ``silence`` / ``silence_end``
 ``modbus bms``            ``state_of_charge`` (percent), ``voltage_sag`` (volts) /
                           ``voltage_restore``, ``exception`` (register, code) /
                           ``exception_end``, ``silence`` / ``silence_end``
@@ -31,8 +34,8 @@ device kind               faults (arguments)
 A fault with an end (``heartbeat_stop`` ends with ``heartbeat_resume``) can be given a duration
 by the scenario; the end is injected then. Devices are named ``SIMULATOR:DEVICE``: a CANopen
 node is ``drive<N>`` / ``bms<N>``, or the ``name`` (or table name) of the cart's table whose
-``node_id`` is N (``can:left``); a Modbus simulator has ``server``, ``drive`` and ``bms``; a serial
-one ``controller``, ``axis0`` and ``axis1``.
+``node_id`` is N (``can:left``); a Modbus simulator has ``server``, ``drive``, ``servo`` and ``bms``; a serial
+one ``controller``, ``axis0`` and ``axis1``; a Modbus servo is ``servo``.
 
 :class:`BenchVocabulary` checks a fault or an observed key against a bench config before anything
 starts (errors name the key and list what there is); ``make_control`` gives the object that
@@ -42,6 +45,7 @@ carries faults out on running simulators and reads their devices (``observe``).
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -165,6 +169,22 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
         FaultKind("sto_release", "the STO input closes again: a fault reset takes"),
         *_MODBUS_STATION_FAULTS,
     ),
+    "modbus servo": _kinds(
+        FaultKind("fault", "the servo faults with the code (its fault-code register shows it; it brakes and holds)",
+                  (Argument("code", int, range=Range(1, 0xFFFF)),)),
+        FaultKind("stall", "the axis stops moving and the drive does not notice (a blocked load inside its "
+                           "following-error window): in position never comes", ends="stall_end"),
+        FaultKind("stall_end", "the axis moves again"),
+        FaultKind("following_error", "the load blocks: the profile runs on, and once it leads the axis by more "
+                                     "than the drive's following-error window the servo trips (following-error "
+                                     "bit, fault 0x8611); the fault reset frees the load"),
+        FaultKind("limit", "a limit switch closes where the axis stands: active while the axis is at or beyond "
+                           "that point; the servo stops at once and moves only away from it",
+                  (Argument("side", str, "positive", choices=("positive", "negative")),), ends="limit_end"),
+        FaultKind("limit_end", "the limit switch is taken away (both, unless a side is named)",
+                  (Argument("side", str, None, choices=("positive", "negative", None)),)),
+        *_MODBUS_STATION_FAULTS,
+    ),
     "modbus bms": _kinds(*_BATTERY_FAULTS, *_MODBUS_STATION_FAULTS),
     "serial controller": _kinds(
         FaultKind("garbage", "every answer is replaced by random bytes and a newline", ends="garbage_end"),
@@ -193,6 +213,9 @@ DEVICE_KEYS: dict[str, tuple[str, ...]] = {
     "modbus server": ("up", "silent", "delay_ms"),
     "modbus drive": ("enabled", "commanded_velocity", "actual_velocity", "controlword", "fault_code", "stall",
                      "silent", "sto"),
+    "modbus servo": ("enabled", "target", "position", "target_deg", "position_deg", "in_position",
+                     "following_error", "limit_positive", "limit_negative", "controlword", "fault_code", "stall",
+                     "silent"),
     "modbus bms": ("state_of_charge", "voltage", "silent"),
     "serial controller": ("connected", "garbage", "silent", "requests", "error_replies"),
     "serial axis": ("enabled", "axis_state", "commanded_velocity", "actual_velocity", "error"),
@@ -256,6 +279,21 @@ def _canopen_devices(settings: Any, cart_config: Mapping[str, Any]) -> list[Devi
     return devices
 
 
+def _degrees_per_count(cart_config: Mapping[str, Any], table: str | None) -> float | None:
+    """Output degrees per count from the ``units`` of cart table ``[table]``, or None."""
+    units = cart_config.get(table, {}).get("units") if table else None
+    if not isinstance(units, Mapping):
+        return None
+    from drivers.config import settings_from_mapping
+    from drivers.units import DriveUnits
+
+    try:
+        per_count = settings_from_mapping(DriveUnits, units, f"{table}.units").radians_per_count
+    except ConfigError:
+        return None  # the cart's own check names the mistake
+    return None if per_count is None else math.degrees(per_count)
+
+
 def devices_of(settings: Any, cart_config: Mapping[str, Any]) -> list[Device]:
     """The devices of one simulator (its settings from ``[[bench.simulator]]``)."""
     if settings.kind == "canopen":
@@ -266,6 +304,11 @@ def devices_of(settings: Any, cart_config: Mapping[str, Any]) -> list[Device]:
         if drive_id is not None:
             devices.append(Device(settings.name, "drive", "modbus drive", (str(drive_id),),
                                   {"unit": drive_id}))
+        servo_id = settings.simulated_servo_id
+        if servo_id is not None:
+            devices.append(Device(settings.name, "servo", "modbus servo", (str(servo_id),),
+                                  {"unit": servo_id, "degrees_per_count": _degrees_per_count(
+                                      cart_config, settings.servo_table)}))
         if settings.bms_id is not None:
             devices.append(Device(settings.name, "bms", "modbus bms", (str(settings.bms_id),),
                                   {"unit": settings.bms_id}))

@@ -152,6 +152,14 @@ def _start_modbus(settings: ModbusSimulatorSettings, workdir: str, cart_config: 
             device_id=settings.simulated_drive_id,
         )
         peers.append(drive)
+    if settings.simulated_servo_id is not None:
+        from drivers.modbus.position_sim import SimulatedServo
+        from drivers.modbus.registers import ServoRegisterMap
+
+        peers.append(SimulatedServo(
+            registers=_register_map(cart_config, settings.servo_table, ServoRegisterMap, where),
+            device_id=settings.simulated_servo_id,
+        ))
     if settings.bms_id is not None:
         peers.append(SimulatedBattery(
             registers=_register_map(cart_config, settings.bms_table, BatteryRegisterMap, where),
@@ -177,7 +185,8 @@ def _start_modbus(settings: ModbusSimulatorSettings, workdir: str, cart_config: 
             return SimulatedModbusServer(peers, rtu_port=pair.device_end, baudrate=settings.baudrate).start()
 
     named_peers = {name: peer for name, peer in zip(
-        [name for name, given in (("drive", settings.simulated_drive_id), ("bms", settings.bms_id)) if given is not None], peers)}
+        [name for name, given in (("drive", settings.simulated_drive_id), ("servo", settings.simulated_servo_id),
+                                   ("bms", settings.bms_id)) if given is not None], peers)}
     control = ModbusControl(devices_of(settings, cart_config), server, named_peers, make_server)
 
     def stop() -> None:

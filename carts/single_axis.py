@@ -100,6 +100,11 @@ class SingleAxisCart(CartDefinition):
     battery: Battery | None = None
     traction: TractionSettings = TractionSettings()
 
+    def other_stop_causes(self) -> list[str]:
+        """Causes of a protective stop of the traction beyond its own drive's (another axis lost,
+        at a limit): a subclass with more axes names them here; none by default."""
+        return []
+
     def shutdown(self) -> None:
         stop_and_close([self.drive], [self.battery], who=type(self).__name__)
 
@@ -145,6 +150,7 @@ class SingleAxisCart(CartDefinition):
                 causes.append(cause)
             if self.follow_tripped:
                 causes.append("wheel not following its command")
+            causes += cart.other_stop_causes()
             stop = self.protective_stop
             reason = stop.update(causes, cart.enabled, cart.reset_faults, self.now_ms)
             toast_protective_stop(self, stop)
