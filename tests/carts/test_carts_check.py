@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "carts" / "configs"
 
 
-@pytest.mark.parametrize("cart", ["diff_drive", "modbus_vfd", "serial_drive"])
+@pytest.mark.parametrize("cart", ["diff_drive", "modbus_vfd", "modbus_steer", "serial_drive"])
 def test_check_lists_loops_fields_and_validates_every_packaged_config(ladder, cart):
     result = ladder("check", cart)
     assert result.returncode == 0, result
