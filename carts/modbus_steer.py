@@ -22,12 +22,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from carts.common import LOST_STATES, ProtectiveStop, clamp, drive_diagnostics, stop_and_close
+from carts.common import (
+    LOST_STATES,
+    ProtectiveStop,
+    clamp,
+    drive_diagnostics,
+    stop_and_close,
+    toast_fault_texts,
+)
 from carts.config import read_cart_config
 from carts.modbus_vfd import ModbusVfdCart
 from carts.single_axis import TractionSettings
 from drivers.base import DriveState
-from drivers.config import Range, setting
+from drivers.config import ConfigError, Range, setting
 from drivers.modbus.battery import ModbusBattery, ModbusBatterySettings
 from drivers.modbus.drive import ModbusDrive, ModbusDriveSettings
 from drivers.modbus.link import check_unit_ids
@@ -87,8 +94,6 @@ class ModbusSteerCart(ModbusVfdCart):
             links["battery"] = settings.battery.link
         check_unit_ids(links, source)
         if settings.steering.units.counts_per_revolution is None:
-            from drivers.config import ConfigError
-
             raise ConfigError(f"{source}: steering.units", "counts_per_revolution",
                               "required: the cart steers in degrees")
         return settings
@@ -138,7 +143,7 @@ class ModbusSteerCart(ModbusVfdCart):
             angle = servo.actual_position_deg
             wanted = clamp(cart.steer_cmd, steer.max_angle_deg)
             self.trigger_if_changed(lambda: state in LOST_STATES, self.on_lost_changed)
-            self.trigger_if_changed(lambda: servo.fault.text if servo.fault else "", self.on_fault_text)
+            toast_fault_texts(self, (servo,))  # a fault code's text, ...
             self.switcher_trigger(cart.reset_faults, servo.reset_fault)
 
             causes = []
@@ -198,10 +203,6 @@ class ModbusSteerCart(ModbusVfdCart):
                 self.cart.toast(f"servo {servo.name} {servo.state.value}: cart stopped", level="error")
             else:
                 self.cart.toast(f"servo {servo.name} back")
-
-        def on_fault_text(self, text: str) -> None:
-            if text:
-                self.cart.toast(text, level="error")
 
         def on_waiting_for_reset(self, waiting: bool) -> None:
             if waiting:
