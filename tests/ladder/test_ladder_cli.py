@@ -134,7 +134,7 @@ def test_an_unknown_cart_name_lists_the_known_ones_and_suggests_the_closest(comm
     result = ladder(command[0], "diff_drvie", *command[1:])
     assert result.returncode == 2, result.stderr
     assert result.stderr.startswith(
-        "ladder: cart 'diff_drvie': no cart of that name (known: diff_drive, modbus_vfd, serial_drive; "
+        "ladder: cart 'diff_drvie': no cart of that name (known: diff_drive, modbus_steer, modbus_vfd, serial_drive; "
     ), result.stderr
     assert result.stderr.rstrip().endswith("did you mean 'diff_drive'?")
     assert "No module named" not in result.stderr
