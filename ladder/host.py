@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 from ladder.cart import build_cart, discover_loops
 from ladder.errors import CartInitError, HostStateError, StoppedDuringInitError, is_expected_failure
+from ladder.offload import ProcessWorker
 from ladder.runner import LoopRunner, error_message, thread_stack
 from ladder.stats import LoopState, LoopStats
 from ladder.toasts import Toasts
@@ -42,6 +43,8 @@ DEFAULT_STOP_GRACE_S = 0.5
 DEFAULT_SHUTDOWN_TIMEOUT_S = 5.0
 #: How long a stop waits for the toasts posted during it to reach their subscribers.
 TOAST_FLUSH_S = 1.0
+#: How long a stop waits for the worker process's running call before it kills it.
+PROCESS_WORKER_STOP_S = 1.0
 #: How long :meth:`CartHost.stop` gives its ``before_shutdown`` callable (a look at the devices).
 BEFORE_SHUTDOWN_TIMEOUT_S = 0.5
 
@@ -80,6 +83,10 @@ class HostCore:
             LoopRunner(loop_class, parameters, cart_class.__name__, toasts, clock_ns)
             for loop_class, parameters in loops
         ]
+        #: Where the loops' ``process_fork`` calls run: a worker process started at the first call.
+        self.process_worker = ProcessWorker(f"ladder-worker-{cart_class.__name__}")
+        for runner in self._runners:
+            runner.process_worker = self.process_worker
         self._started = False
         self._loops_started = False
         self._stopped = False
@@ -439,6 +446,7 @@ class CartHost(HostCore):
         if before_shutdown is not None:
             self._call_before_shutdown(before_shutdown)
         self._call_shutdown()
+        self.process_worker.stop(PROCESS_WORKER_STOP_S)  # after shutdown(): the drives are safe first
         self.toasts.flush(TOAST_FLUSH_S)
         self.toasts.release_dispatcher()
         logger.info("cart %s: stopped", name)

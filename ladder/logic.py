@@ -17,6 +17,8 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Generic, Hashable, Protocol, Sequence, TypeVar
 
+from ladder.offload import ProcessWorker, check_importable
+
 CartT = TypeVar("CartT")
 ValueT = TypeVar("ValueT")
 
@@ -101,6 +103,10 @@ class LoopBinding(Protocol):
     def report_fork_failure(self, error: Exception) -> None:
         """An ``isochronous_fork`` action raised ``error`` on its worker thread."""
 
+    @property
+    def process_worker(self) -> ProcessWorker | None:
+        """The host's worker process for ``process_fork`` (None: the runner has no host)."""
+
 
 class LadderLogic(Generic[CartT]):
     """Base class of a timed loop. Subclass it inside a cart and decorate with use_ladder_logic.
@@ -124,6 +130,7 @@ class LadderLogic(Generic[CartT]):
         self._ladder_now_ms = 0.0
         self._ladder_state: dict[Hashable, Any] = {}
         self._ladder_forks: dict[Hashable, threading.Thread] = {}
+        self._ladder_process_calls: set[Hashable] = set()  # process_fork sites awaiting a result
 
     def _ladder_reset_helpers(self) -> None:
         self._ladder_state.clear()
@@ -292,6 +299,49 @@ class LadderLogic(Generic[CartT]):
         )
         self._ladder_forks[site] = worker
         worker.start()
+        return True
+
+    def process_fork(
+        self,
+        function: Callable[..., Any],
+        *args: Any,
+        on_result: Callable[[Any], Any] | None = None,
+        key: Hashable = None,
+    ) -> bool:
+        """Run ``function(*args)`` in the host's worker process unless the previous call from this
+        call site has not come back yet: work heavy by nature (a planner) off the interpreter the
+        loops share (see :mod:`ladder.offload`).
+
+        Returns True when it sent one. ``on_result(value)`` runs on this loop's own thread, as a
+        priority action before a later ``operation()``; until then the call site counts as busy.
+        An exception in ``function`` (or a worker that died) is reported as an ``isochronous_fork``
+        failure is (logged, toasted "Ladder fork broken"), never raised in the loop. ``function``
+        must be a module-level function (TypeError here otherwise); arguments and result must pickle.
+        """
+        site = self._site("process_fork", key)
+        if site in self._ladder_process_calls:
+            return False
+        reference = check_importable(function)
+        worker = self._ladder_runner.process_worker
+        if worker is None:
+            raise RuntimeError(f"loop {self.name}: process_fork needs a host (CartHost or SteppedHost)")
+
+        def done(ok: bool, value: Any) -> None:  # on the worker's receiving thread
+            def deliver() -> None:  # on this loop's thread
+                self._ladder_process_calls.discard(site)
+                if not ok:
+                    self._ladder_runner.report_fork_failure(value)
+                elif on_result is not None:
+                    on_result(value)
+
+            self.priority_actions.post(deliver)
+
+        self._ladder_process_calls.add(site)
+        try:
+            worker.submit(reference, args, done)
+        except Exception:
+            self._ladder_process_calls.discard(site)
+            raise
         return True
 
     def _run_fork(self, action: Callable[[], Any]) -> None:

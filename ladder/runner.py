@@ -15,6 +15,7 @@ import threading
 import traceback
 from typing import TYPE_CHECKING, Any, Callable
 
+from ladder.offload import ProcessWorker
 from ladder.logic import LadderLogic
 from ladder.parameters import LoopParameters
 from ladder.stats import LoopState, LoopStats, StatsRecorder
@@ -95,6 +96,8 @@ class LoopRunner:
         self.stall_reported_serial = -1
         self.thread_ident: int | None = None
         self.ended_reason: str | None = None
+        #: The host's worker process for ``process_fork`` (set by the host; None: none).
+        self.process_worker: ProcessWorker | None = None
         #: A recording's buffer of this loop's ticks (``collections.deque`` with a ``maxlen``), or
         #: None. Each tick appends ``(tick_serial, iteration, due_ns, started_ns, finished_ns,
         #: failed)``: one append, which a deque does atomically, so the recorder's thread drains it

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from ladder.errors import HostStateError
-from ladder.host import HostCore
+from ladder.host import PROCESS_WORKER_STOP_S, HostCore
 from ladder.runner import NANOSECONDS_PER_MS
 from ladder.scenario import ScenarioResult, load_scenario, run_scenario
 from ladder.stats import LoopState
@@ -90,6 +90,7 @@ class SteppedHost(HostCore):
                         worker.join(10.0)
                 runner.log_folded_errors()
         self._call_shutdown()
+        self.process_worker.stop(PROCESS_WORKER_STOP_S)
 
     def __enter__(self) -> SteppedHost:
         self.start()
