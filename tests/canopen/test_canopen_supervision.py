@@ -129,7 +129,7 @@ def test_one_callback_per_lost_and_recovered_transition(network, channel, other_
         checks += check_until(supervisor, lambda: len(calls) == 3)
         assert calls[2][0] is True
         silence_ms = int(re.fullmatch(r"no heartbeat for (\d+) ms", calls[2][1]).group(1))
-        assert silence_ms > 300
+        assert silence_ms >= 300  # lost once the silence passed 0.3 s; the text rounds it to the ms
         peer.start_heartbeat()
         checks += check_until(supervisor, lambda: len(calls) == 4)
         assert calls[3] == (False, "back in OPERATIONAL")
