@@ -15,6 +15,9 @@ over the rounds are printed):
 6. ~1000 dashboard writes/s (a token's, from another process) for ``--seconds``: Control p99 / max
    against the same host idle, on this machine as it is ("quiet") and beside two CPU-hog
    processes ("loaded").
+7. A planner (200 ms of pure-Python CPU twice a second) beside the 50 Hz Control loop: on a
+   thread (``isochronous_fork``) and in the host's worker process (``process_fork``); baseline
+   the loop without it.
 
 A benchmark prints; it gates nothing. Run it on a quiet machine:
 
@@ -247,6 +250,68 @@ def dashboard_writes(rounds: int, seconds: float, hogs: int) -> dict[str, list[f
     return figures
 
 
+def spin(seconds: float) -> int:
+    """A planner's work: pure-Python CPU for ``seconds`` (sent to the worker process by name)."""
+    end = time.process_time() + seconds
+    count = 0
+    while time.process_time() < end:
+        count += 1
+    return count
+
+
+def planner_phase(seconds: float, where: str | None) -> tuple[float, float, int]:
+    """Control p99 / max lateness (ms) beside a 2 Hz planner run ``where`` ("thread", "process" or
+    None: no planner), and the plans completed."""
+    from ladder import CartDefinition, CartHost, LadderLogic, use_ladder_logic
+
+    class PlannerCart(CartDefinition):
+        def init(self) -> None:
+            self.plans = 0
+
+        def planned(self, _count: int) -> None:
+            self.plans += 1
+
+        @use_ladder_logic(interval_ms=20)
+        class Control(LadderLogic["PlannerCart"]):
+            def operation(self, iteration: int) -> None:
+                pass
+
+        @use_ladder_logic(interval_ms=500)
+        class Planner(LadderLogic["PlannerCart"]):
+            def operation(self, iteration: int) -> None:
+                cart = self.cart
+                if where == "thread":
+                    self.isochronous_fork(lambda: cart.planned(spin(0.2)))
+                elif where == "process":
+                    self.process_fork(spin, 0.2, on_result=cart.planned)
+
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(COMMAND_SWITCH_INTERVAL_S)
+    host = CartHost(PlannerCart)
+    try:
+        host.start()
+        host.wait(seconds)
+        host.stop()
+    finally:
+        host.stop()
+        sys.setswitchinterval(previous)
+    control = host.stats()["Control"]
+    return control.lateness.p99_ms, control.lateness.max_ms, host.cart.plans
+
+
+def planner(rounds: int, seconds: float) -> dict[str, list[float]]:
+    figures: dict[str, list[float]] = {}
+    for _ in range(rounds):
+        for where in (None, "thread", "process"):
+            label = where or "none"
+            late_p99, late_max, plans = planner_phase(seconds, where)
+            figures.setdefault(f"{label} p99", []).append(late_p99)
+            figures.setdefault(f"{label} max", []).append(late_max)
+            if where is not None:
+                figures.setdefault(f"{label} plans", []).append(plans)
+    return figures
+
+
 def show(title: str, figures: dict[str, list[float]], goal: str, digits: int = 2) -> None:
     print(f"\n{title}")
     for key, values in figures.items():
@@ -258,8 +323,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3, help="rounds of each row (default 3)")
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds of each run (default 10)")
-    parser.add_argument("--only", nargs="+", type=int, choices=range(1, 7), default=list(range(1, 7)),
-                        metavar="ROW", help="the rows to measure (1-6; 3 and 4 are one run)")
+    parser.add_argument("--only", nargs="+", type=int, choices=range(1, 8), default=list(range(1, 8)),
+                        metavar="ROW", help="the rows to measure (1-7; 3 and 4 are one run)")
     arguments = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the refused writes' folded warnings are expected
     rows: dict[int, Callable[[Path], None]] = {}
@@ -283,6 +348,9 @@ def main() -> None:
         show("6b. ~1000 dashboard writes/s beside two CPU-hog processes (ms)", dashboard_writes(rounds, seconds, 2),
              "flood p99 <= idle p99 + 0.5, flood max <= idle max + 1"),
     )
+    rows[7] = lambda _: show(
+        "7. a 2 Hz planner of 200 ms CPU beside the 50 Hz Control loop: none, thread, worker process (ms)",
+        planner(rounds, seconds), "process p99 / max near none's; plans: the planner kept its rate", 2)
     with tempfile.TemporaryDirectory() as folder:
         for row in sorted(set(3 if row == 4 else row for row in arguments.only)):
             rows[row](Path(folder))
