@@ -125,6 +125,110 @@ class ControlWordQueue:
             return len(self._pending)
 
 
+class StatusWordDrive(CommandedDrive):
+    """What a Modbus drive run by a control word and read by a status word has in common: the
+    velocity drive (:class:`ModbusDrive`) and the position servo
+    (:class:`drivers.modbus.position.ModbusPositionDrive`).
+
+    Each ``write()`` of a subclass hands this tick's words to a background exchange, which
+    publishes what it read back (``_published``: ``time``, ``status``, ``fault_code`` and the
+    drive's own values). Here: the tick's ``read()`` with its loss rules, the control word for the
+    wanted state, the state from the status word and fault code (Safe Torque Off told apart by
+    the map's ``sto_fault_code``), and register access by name. A subclass's ``__init__`` sets
+    what these use (``settings``, ``registers``, ``_lock``, ``_link``, ``_worker``, ...) and it
+    defines ``_send_only_disabled_locked()``.
+    """
+
+    _logger = logger
+
+    def _send_only_disabled_locked(self) -> None:
+        """Unsent words dropped: every exchange from now sends only what leaves the drive disabled."""
+        raise NotImplementedError
+
+    def read(self) -> None:
+        was_online = self._state is not DriveState.OFFLINE
+        with self._lock:
+            link_losses, link_loss_error = self._link_losses, self._link_loss_error
+        self._feedback = self._take_published()
+        self._update_state()
+        if link_losses != self._link_losses_seen:
+            # Even if it is back already: it went away since the last tick, maybe restarted.
+            self._link_losses_seen = link_losses
+            self._state = DriveState.OFFLINE
+            reason = f"link down: {link_loss_error}"
+        else:
+            reason = f"no feedback for more than {self.settings.stale_after_s:g} s"
+        if self._watch_for_loss(was_online, reason):
+            with self._lock:
+                self._send_only_disabled_locked()
+
+    def _control_word(self, wanted: WantedState, reset: bool) -> int:
+        registers = self.registers
+        word = 0
+        if wanted is WantedState.ENABLED:
+            word |= 1 << registers.control_enable_bit
+        elif wanted is WantedState.QUICK_STOP:
+            word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
+        if reset:
+            word = 1 << registers.control_fault_reset_bit
+        return word
+
+    def _take_published(self) -> Any:
+        with self._lock:
+            return type(self._published)(**vars(self._published))
+
+    def _update_state(self) -> None:
+        feedback = self._feedback
+        registers = self.registers
+        if not self._opened or time.monotonic() - feedback.time > self.settings.stale_after_s:
+            self._state = DriveState.OFFLINE
+            return
+        status = feedback.status
+        if status & (1 << registers.status_fault_bit):
+            self._state = DriveState.FAULT
+            if self._fault is None or self._fault.code != feedback.fault_code:
+                text = self._fault_texts.get(
+                    feedback.fault_code, f"drive fault code {feedback.fault_code:#06x}"
+                )
+                detail: dict[str, object] = {}
+                if feedback.fault_code == registers.sto_fault_code:
+                    text = (f"{self.name}: STO active: drive cannot enable (its Safe Torque Off input is open; "
+                            f"fault code {feedback.fault_code:#06x})")
+                    detail["sto"] = True
+                self._fault = DriveFault(feedback.fault_code, text, time.monotonic(), detail=detail)
+                logger.warning("%s: fault %s: %s", self.name, feedback.fault_code, text)
+            return
+        self._fault = None
+        if status & (1 << registers.status_quick_stop_bit):
+            self._state = DriveState.QUICK_STOP
+        elif status & (1 << registers.status_enabled_bit):
+            self._state = DriveState.ENABLED
+        elif self._wanted is WantedState.ENABLED:
+            self._state = DriveState.ENABLING
+        else:
+            self._state = DriveState.DISABLED
+
+    def read_register(self, name: str) -> float:
+        """Read a mapped register by name now; raises the typed errors."""
+        spec = self._named.get(name)
+        if spec is None:
+            raise KeyError(f"{self.name}: no register {name!r} (known: {', '.join(self._named)})")
+        return self._link.read(name, spec)
+
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    @property
+    def fault(self) -> DriveFault | None:
+        return self._fault
+
+    @property
+    def last_error(self) -> Exception | None:
+        """The last error of the background exchange (typed), or None."""
+        return self._worker.last_error
+
+
 @dataclass
 class _Feedback:
     time: float = 0.0
@@ -133,10 +237,8 @@ class _Feedback:
     fault_code: int = 0
 
 
-class ModbusDrive(CommandedDrive):
+class ModbusDrive(StatusWordDrive):
     """A drive whose control word, setpoint, actual speed and status live in Modbus registers."""
-
-    _logger = logger
 
     def __init__(self, settings: ModbusDriveSettings) -> None:
         super().__init__()
@@ -208,23 +310,6 @@ class ModbusDrive(CommandedDrive):
 
     # --- the tick ------------------------------------------------------------------------
 
-    def read(self) -> None:
-        was_online = self._state is not DriveState.OFFLINE
-        with self._lock:
-            link_losses, link_loss_error = self._link_losses, self._link_loss_error
-        self._feedback = self._take_published()
-        self._update_state()
-        if link_losses != self._link_losses_seen:
-            # Even if it is back already: it went away since the last tick, maybe restarted.
-            self._link_losses_seen = link_losses
-            self._state = DriveState.OFFLINE
-            reason = f"link down: {link_loss_error}"
-        else:
-            reason = f"no feedback for more than {self.settings.stale_after_s:g} s"
-        if self._watch_for_loss(was_online, reason):
-            with self._lock:
-                self._send_only_disabled_locked()
-
     def write(self) -> None:
         with self._lock:
             # Lost (as of read(), or since: the exchange thread saw the link go down meanwhile):
@@ -244,52 +329,6 @@ class ModbusDrive(CommandedDrive):
         """Unsent words dropped: every exchange from now sends control word 0 and setpoint 0."""
         self._pending_setpoint = 0.0
         self._control_words.forget(0)
-
-    def _control_word(self, wanted: WantedState, reset: bool) -> int:
-        registers = self.registers
-        word = 0
-        if wanted is WantedState.ENABLED:
-            word |= 1 << registers.control_enable_bit
-        elif wanted is WantedState.QUICK_STOP:
-            word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
-        if reset:
-            word = 1 << registers.control_fault_reset_bit
-        return word
-
-    def _take_published(self) -> _Feedback:
-        with self._lock:
-            return _Feedback(**vars(self._published))
-
-    def _update_state(self) -> None:
-        feedback = self._feedback
-        registers = self.registers
-        if not self._opened or time.monotonic() - feedback.time > self.settings.stale_after_s:
-            self._state = DriveState.OFFLINE
-            return
-        status = feedback.status
-        if status & (1 << registers.status_fault_bit):
-            self._state = DriveState.FAULT
-            if self._fault is None or self._fault.code != feedback.fault_code:
-                text = self._fault_texts.get(
-                    feedback.fault_code, f"drive fault code {feedback.fault_code:#06x}"
-                )
-                detail: dict[str, object] = {}
-                if feedback.fault_code == registers.sto_fault_code:
-                    text = (f"{self.name}: STO active: drive cannot enable (its Safe Torque Off input is open; "
-                            f"fault code {feedback.fault_code:#06x})")
-                    detail["sto"] = True
-                self._fault = DriveFault(feedback.fault_code, text, time.monotonic(), detail=detail)
-                logger.warning("%s: fault %s: %s", self.name, feedback.fault_code, text)
-            return
-        self._fault = None
-        if status & (1 << registers.status_quick_stop_bit):
-            self._state = DriveState.QUICK_STOP
-        elif status & (1 << registers.status_enabled_bit):
-            self._state = DriveState.ENABLED
-        elif self._wanted is WantedState.ENABLED:
-            self._state = DriveState.ENABLING
-        else:
-            self._state = DriveState.DISABLED
 
     # --- background exchange -------------------------------------------------------------
 
@@ -347,13 +386,6 @@ class ModbusDrive(CommandedDrive):
 
     # --- blocking parameter access (init(), tools; not for the tick) ---------------------
 
-    def read_register(self, name: str) -> float:
-        """Read a mapped register by name now; raises the typed errors."""
-        spec = self._named.get(name)
-        if spec is None:
-            raise KeyError(f"{self.name}: no register {name!r} (known: {', '.join(self._named)})")
-        return self._link.read(name, spec)
-
     def write_register(self, name: str, value: float) -> None:
         """Write a mapped register by name now; raises the typed errors."""
         spec = self._named.get(name)
@@ -364,21 +396,8 @@ class ModbusDrive(CommandedDrive):
     # --- state ---------------------------------------------------------------------------
 
     @property
-    def state(self) -> DriveState:
-        return self._state
-
-    @property
     def actual_velocity(self) -> float:
         return self._feedback.actual_rpm if self._state is not DriveState.OFFLINE else 0.0
-
-    @property
-    def fault(self) -> DriveFault | None:
-        return self._fault
-
-    @property
-    def last_error(self) -> Exception | None:
-        """The last error of the background exchange (typed), or None."""
-        return self._worker.last_error
 
     def diagnostics(self) -> dict[str, Any]:
         """Link health and counters, with the status and fault decoded for people.
@@ -412,4 +431,4 @@ class ModbusDrive(CommandedDrive):
         return ", ".join(flags) or "disabled"
 
 
-__all__ = ["ControlWordQueue", "ModbusDrive", "ModbusDriveSettings", "ModbusExceptionError"]
+__all__ = ["ControlWordQueue", "ModbusDrive", "ModbusDriveSettings", "ModbusExceptionError", "StatusWordDrive"]

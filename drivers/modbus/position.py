@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from drivers.base import (
-    CommandedDrive,
     DriveFault,
     DriveNotFoundError,
     DriveState,
@@ -39,7 +38,7 @@ from drivers.base import (
     WrongModeError,
 )
 from drivers.config import Range, setting, settings_from_mapping
-from drivers.modbus.drive import ControlWordQueue
+from drivers.modbus.drive import ControlWordQueue, StatusWordDrive
 from drivers.modbus.link import ExchangeWorker, ModbusLink, ModbusLinkSettings
 from drivers.modbus.registers import (
     ModbusError,
@@ -98,10 +97,9 @@ class _Feedback:
     generation: int = -1  # the target generation written before this feedback was read
 
 
-class ModbusPositionDrive(ScaledMotion, CommandedDrive):
+class ModbusPositionDrive(ScaledMotion, StatusWordDrive):
     """A position servo whose control word, target, actual position and status live in Modbus registers."""
 
-    _logger = logger
     mode = OperatingMode.POSITION
 
     def __init__(self, settings: ModbusPositionDriveSettings) -> None:
@@ -237,22 +235,6 @@ class ModbusPositionDrive(ScaledMotion, CommandedDrive):
 
     # --- the tick ------------------------------------------------------------------------
 
-    def read(self) -> None:
-        was_online = self._state is not DriveState.OFFLINE
-        with self._lock:
-            link_losses, link_loss_error = self._link_losses, self._link_loss_error
-        self._feedback = self._take_published()
-        self._update_state()
-        if link_losses != self._link_losses_seen:
-            self._link_losses_seen = link_losses
-            self._state = DriveState.OFFLINE
-            reason = f"link down: {link_loss_error}"
-        else:
-            reason = f"no feedback for more than {self.settings.stale_after_s:g} s"
-        if self._watch_for_loss(was_online, reason):
-            with self._lock:
-                self._send_only_disabled_locked()
-
     def write(self) -> None:
         with self._lock:
             lost = self._state is DriveState.OFFLINE or self._link_losses != self._link_losses_seen
@@ -276,49 +258,10 @@ class ModbusPositionDrive(ScaledMotion, CommandedDrive):
         self._pending_target = None
         self._control_words.forget(0)
 
-    def _control_word(self, wanted: WantedState, reset: bool) -> int:
-        registers = self.registers
-        word = 0
-        if wanted is WantedState.ENABLED:
-            word |= 1 << registers.control_enable_bit
-        elif wanted is WantedState.QUICK_STOP:
-            word |= (1 << registers.control_enable_bit) | (1 << registers.control_quick_stop_bit)
-        if reset:
-            word = 1 << registers.control_fault_reset_bit
-        return word
-
-    def _take_published(self) -> _Feedback:
-        with self._lock:
-            return _Feedback(**vars(self._published))
-
     def _bit(self, bit: int | None) -> bool | None:
         if bit is None:
             return None
         return bool(self._feedback.status & (1 << bit))
-
-    def _update_state(self) -> None:
-        feedback = self._feedback
-        registers = self.registers
-        if not self._opened or time.monotonic() - feedback.time > self.settings.stale_after_s:
-            self._state = DriveState.OFFLINE
-            return
-        status = feedback.status
-        if status & (1 << registers.status_fault_bit):
-            self._state = DriveState.FAULT
-            if self._fault is None or self._fault.code != feedback.fault_code:
-                text = self._fault_texts.get(feedback.fault_code, f"drive fault code {feedback.fault_code:#06x}")
-                self._fault = DriveFault(feedback.fault_code, text, time.monotonic())
-                logger.warning("%s: fault %#06x: %s", self.name, feedback.fault_code, text)
-            return
-        self._fault = None
-        if status & (1 << registers.status_quick_stop_bit):
-            self._state = DriveState.QUICK_STOP
-        elif status & (1 << registers.status_enabled_bit):
-            self._state = DriveState.ENABLED
-        elif self._wanted is WantedState.ENABLED:
-            self._state = DriveState.ENABLING
-        else:
-            self._state = DriveState.DISABLED
 
     # --- background exchange -------------------------------------------------------------
 
@@ -375,20 +318,7 @@ class ModbusPositionDrive(ScaledMotion, CommandedDrive):
             self._send_only_disabled_locked()
         logger.debug("%s: link down, sending disabled once it is back", self.name)
 
-    # --- blocking parameter access (init(), tools; not for the tick) ---------------------
-
-    def read_register(self, name: str) -> float:
-        """Read a mapped register by name now; raises the typed errors."""
-        spec = self._named.get(name)
-        if spec is None:
-            raise KeyError(f"{self.name}: no register {name!r} (known: {', '.join(self._named)})")
-        return self._link.read(name, spec)
-
     # --- state ---------------------------------------------------------------------------
-
-    @property
-    def state(self) -> DriveState:
-        return self._state
 
     @property
     def online(self) -> bool:
@@ -469,15 +399,6 @@ class ModbusPositionDrive(ScaledMotion, CommandedDrive):
     def negative_limit(self) -> bool | None:
         """The negative limit switch is active; None while lost or without the bit."""
         return self._bit(self.registers.status_negative_limit_bit) if self.online else None
-
-    @property
-    def fault(self) -> DriveFault | None:
-        return self._fault
-
-    @property
-    def last_error(self) -> Exception | None:
-        """The last error of the background exchange (typed), or None."""
-        return self._worker.last_error
 
     def move_time_s(self, distance_counts: float) -> float | None:
         """How long the profile in force takes to move ``distance_counts`` from standstill to

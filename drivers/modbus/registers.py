@@ -298,7 +298,7 @@ class ServoRegisterMap:
             "status_following_error_bit", "status_homing_required_bit", "status_homed_bit",
             "status_positive_limit_bit", "status_negative_limit_bit",
         )
-    }
+    } | {"sto_fault_code": Range(1, 0xFFFF)}
 
     control: RegisterSpec = setting(RegisterSpec(address=0, writable=True), doc="the control word (its bits below), written every exchange; a writable holding register")
     target: RegisterSpec = setting(RegisterSpec(address=1, width=32, signed=True, writable=True), doc="the position setpoint in position counts, written every exchange while the drive is enabled (else the actual position: it holds where it is); a writable holding register")
@@ -321,6 +321,7 @@ class ServoRegisterMap:
     status_positive_limit_bit: int | None = setting(None, doc="set: the positive limit switch is active (the drive moves only away from it); absent: no such input")
     status_negative_limit_bit: int | None = setting(None, doc="set: the negative limit switch is active; absent: no such input")
     fault_texts: dict[str, str] = setting(factory=dict, doc='fault code to the text a person reads, e.g. `{ "0x8611" = "following error" }`; the codes are strings (TOML keys are), decimal or hexadecimal with `0x`')
+    sto_fault_code: int | None = setting(None, doc="the fault code with which the servo reports Safe Torque Off (its maker's); the driver then says `STO active: drive cannot enable`; absent: told apart from no other fault")
 
     def validate(self) -> None:
         for name in ("control", "target", "profile_velocity", "profile_acceleration"):

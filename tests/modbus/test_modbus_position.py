@@ -204,3 +204,19 @@ def test_bad_servo_configs_name_the_key() -> None:
         ModbusPositionDriveSettings.from_mapping({"units": {"gear_ratio": -2.0}}, "steering")
     with pytest.raises(ConfigError, match=r"status_positive_limit_bit: bit 4 is status_in_position_bit's too"):
         ModbusPositionDriveSettings.from_mapping({"registers": {"status_positive_limit_bit": 4}}, "steering")
+
+
+@pytest.mark.timeout(30)
+def test_the_maps_sto_fault_code_is_named_as_safe_torque_off(loop, servo_server, servo: SimulatedServo) -> None:
+    sto_code = 0x5091  # the maker's code for STO, given in the map as sto_fault_code
+    drive = make_drive(servo_server.port, registers={**REGISTERS, "sto_fault_code": sto_code})
+    drive.open()
+    try:
+        enabled(loop, drive)
+        servo.inject_fault(sto_code)
+        loop.until(drive, lambda: drive.state is DriveState.FAULT, 2.0)
+        assert drive.fault is not None and drive.fault.code == sto_code
+        assert drive.fault.text.startswith("steering: STO active: drive cannot enable"), drive.fault.text
+        assert drive.fault.detail == {"sto": True}
+    finally:
+        drive.close()
