@@ -29,6 +29,7 @@ import logging
 import multiprocessing
 import pickle
 import queue
+import signal
 import sys
 import threading
 import traceback
@@ -112,6 +113,8 @@ def _resolve(reference: FunctionReference) -> Callable[..., Any]:
 
 def _serve(connection: Connection) -> None:
     """The worker process: run each call received, send back (number, ok, result)."""
+    # A Ctrl-C reaches the whole process group: the host stops the worker, not the terminal.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
             request = connection.recv()

@@ -198,3 +198,81 @@ def test_a_function_of_a_plugin_loaded_from_a_path_and_its_own_argument_types_re
     finally:
         del sys.modules[name]
     assert worker_pid != os.getpid() and route == [(0.0, 0.0), (2.0, 3.0)]
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_on_the_guides_planner_leaves_no_process_and_no_traceback():
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    ladder = subprocess.Popen(
+        [sys.executable, "-m", "ladder", "run", "docs/examples/planner/planner.py:PlannerCart",
+         "--config", "docs/examples/planner/planner.toml", "--status"],
+        cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,  # a process group of its own, as a terminal's foreground job is
+    )
+    try:
+        for line in ladder.stdout:  # a status line a second: wait for a route from the worker
+            if re.search(r"plans [1-9]", line):
+                break
+        else:
+            pytest.fail("the planner never brought a route back")
+        os.killpg(ladder.pid, signal.SIGINT)  # Ctrl-C: the whole group, the worker included
+        _, stderr = ladder.communicate(timeout=30)
+    finally:
+        if ladder.poll() is None:
+            os.killpg(ladder.pid, signal.SIGKILL)
+            ladder.wait()
+    assert ladder.returncode == 0, stderr[-3000:]
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr[-3000:]
+    # Nothing of the group is left soon after, the worker process and its forkserver included
+    # (they end on the closed pipes of the process that started them).
+    deadline = time.monotonic() + 10 * FACTOR
+    left = group_members(ladder.pid)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)  # polling /proc: a process of another parent has no event to wait on
+        left = group_members(ladder.pid)
+    assert not left, left
+
+
+def group_members(group: int) -> list[str]:
+    """The command lines of the live processes in process group ``group``."""
+    from pathlib import Path
+
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            members.append((stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+    return members
+
+
+@pytest.mark.timeout(60)
+def test_the_worker_ignores_ctrl_c_which_reaches_the_whole_process_group():
+    from ladder.offload import ProcessWorker, check_importable
+
+    worker = ProcessWorker("ctrl-c-test")
+    answers: list[tuple[bool, Any]] = []
+    answered = threading.Event()
+
+    def done(ok: bool, value: Any) -> None:
+        answers.append((ok, value))
+        answered.set()
+
+    try:
+        worker.submit(check_importable(offload_work.pid_and_square), (2,), done)
+        assert answered.wait(20 * FACTOR)
+        first_pid = answers[0][1][0]
+        os.kill(first_pid, signal.SIGINT)  # what a Ctrl-C in the cart's terminal sends it too
+        answered.clear()
+        worker.submit(check_importable(offload_work.pid_and_square), (3,), done)
+        assert answered.wait(20 * FACTOR)
+    finally:
+        worker.stop(5.0)
+    assert answers[1] == (True, (first_pid, 9)), "the same worker answered: it did not die of the Ctrl-C"
