@@ -106,12 +106,16 @@ def test_a_hub_that_stops_reading_never_holds_a_sender_up():
         client = HubBus(channel=str(hub.path))
         receiver = HubBus(channel=str(hub.path))  # never reads: its frames are dropped, not queued
         try:
-            for _ in range(5000):
-                try:
-                    client.send(frame())
-                except can.CanOperationError:
-                    pass  # "not taking frames": the frame is not sent, the sender goes on
-            assert hub.dropped > 0
+            # The sender waits for room (up to 2 s a frame), so every frame reaches the hub however
+            # slowly the hub's thread runs beside other load; a hub held up by the stuck receiver
+            # would stop taking frames and this send would raise.
+            sent = 0
+            while hub.dropped == 0 and sent < 100_000:
+                client.send(frame(), timeout=2.0 * time_factor())
+                sent += 1
+            assert hub.dropped > 0, f"{sent} frames sent, none dropped for the receiver that never reads"
+            for _ in range(200):  # and the sender goes on being served after the first drop
+                client.send(frame(), timeout=2.0 * time_factor())
         finally:
             client.shutdown()
             receiver.shutdown()
