@@ -86,10 +86,24 @@ def host_loop(interval_ms: float, ticks: int) -> tuple[list[float], float]:
     return lateness, cpu[0] if cpu else float("nan")
 
 
-def three_loops_with_busy_thread(seconds: float, switch_interval: float) -> dict[str, list[float]]:
+def run_queue_wait_ns() -> int:
+    """How long the calling thread has waited runnable for a CPU, in total (Linux schedstat)."""
+    with open(f"/proc/self/task/{threading.get_native_id()}/schedstat") as stats:
+        return int(stats.read().split()[1])
+
+
+def three_loops_with_busy_thread(
+    seconds: float, switch_interval: float, realtime: bool = False, run_queue: list | None = None,
+) -> dict[str, list[float]]:
+    """Lateness (ms) of 50/5/1 Hz no-op loops beside a CPU-busy Python thread.
+
+    ``realtime``: the Control loop asks for SCHED_FIFO. ``run_queue``: filled with one
+    ``(lateness_ms, run_queue_wait_ms)`` per Control tick, the wait for a CPU since the tick before.
+    """
     previous = sys.getswitchinterval()
     sys.setswitchinterval(switch_interval)
     stop_busy = threading.Event()
+    control_ticks: list[tuple[int, float, int]] = []
 
     def busy() -> None:
         counter = 0
@@ -98,10 +112,11 @@ def three_loops_with_busy_thread(seconds: float, switch_interval: float) -> dict
                 counter += 1
 
     class Cart(CartDefinition):
-        @use_ladder_logic(interval_ms=20)
+        @use_ladder_logic(interval_ms=20, realtime=realtime)
         class Control(LadderLogic["Cart"]):
             def operation(self, iteration: int) -> None:
-                pass
+                if run_queue is not None:
+                    control_ticks.append((iteration, self.now_ms, run_queue_wait_ns()))
 
         @use_ladder_logic(interval_ms=200)
         class Battery(LadderLogic["Cart"]):
@@ -123,6 +138,10 @@ def three_loops_with_busy_thread(seconds: float, switch_interval: float) -> dict
     stop_busy.set()
     worker.join()
     sys.setswitchinterval(previous)
+    if run_queue is not None:
+        origin_ms = host.runners[0].origin_ns / 1e6
+        for (_, _, waited_before), (iteration, started_ms, waited) in zip(control_ticks, control_ticks[1:]):
+            run_queue.append((started_ms - origin_ms - 20 * iteration, (waited - waited_before) / 1e6))
     result = {}
     for runner in host.runners:
         window = runner.stats.lateness

@@ -12,6 +12,8 @@ over the rounds are printed):
 5. 50/5/1 Hz loops beside a CPU-busy Python thread, at the ``ladder`` command's 0.5 ms switch
    interval: Control p99 / max, in this process and under ``ladder run`` of a cart whose
    ``init()`` starts the busy thread; baseline the same cart under ``ladder run`` without it.
+   Also: how many Control ticks were over 2 ms late and how many of those had waited over 1 ms
+   runnable for a CPU (Linux schedstat), and both runs again with the Control loop realtime.
 6. ~1000 dashboard writes/s (a token's, from another process) for ``--seconds``: Control p99 / max
    against the same host idle, on this machine as it is ("quiet") and beside two CPU-hog
    processes ("loaded").
@@ -173,12 +175,13 @@ def cart_on_bench(rounds: int, seconds: float, workdir: Path) -> dict[str, list[
     return figures
 
 
-def ladder_run_busy(seconds: float, workdir: Path, busy: bool) -> dict:
+def ladder_run_busy(seconds: float, workdir: Path, busy: bool, realtime: bool = False) -> dict:
     plugin = workdir / "busy_cart.py"
     plugin.write_text(BUSY_CART)
-    config = workdir / f"busy-{busy}.toml"
-    config.write_text(f"busy = {'true' if busy else 'false'}\n")
-    summary_path = workdir / f"busy-{busy}.json"
+    config = workdir / f"busy-{busy}-{realtime}.toml"
+    config.write_text(f"busy = {'true' if busy else 'false'}\n"
+                      + ("[loops.Control]\nrealtime = true\n" if realtime else ""))
+    summary_path = workdir / f"busy-{busy}-{realtime}.json"
     subprocess.run(
         [sys.executable, "-m", "ladder", "--log-level", "warning", "run", f"{plugin}:BusyCart",
          "--config", str(config), "--duration", str(seconds), "--summary-json", str(summary_path)],
@@ -188,14 +191,24 @@ def ladder_run_busy(seconds: float, workdir: Path, busy: bool) -> dict:
 
 
 def busy_thread(rounds: int, seconds: float, workdir: Path) -> dict[str, list[float]]:
+    """Row 5, and where its late ticks went: those over 2 ms that waited over 1 ms for a CPU."""
     figures: dict[str, list[float]] = {key: [] for key in (
-        "thread p99", "thread max", "run idle p99", "run idle max", "run thread p99", "run thread max")}
+        "thread p99", "thread max", "late>2ms", "of which cpu", "rt thread p99", "rt thread max",
+        "run idle p99", "run idle max", "run thread p99", "run thread max", "run rt p99", "run rt max")}
     for _ in range(rounds):
-        with_thread = three_loops_with_busy_thread(seconds, COMMAND_SWITCH_INTERVAL_S)["Control"]
+        run_queue: list[tuple[float, float]] = []
+        with_thread = three_loops_with_busy_thread(seconds, COMMAND_SWITCH_INTERVAL_S, run_queue=run_queue)["Control"]
         figures["thread p99"].append(p99(with_thread))
         figures["thread max"].append(max(with_thread))
-        for label, busy in (("run idle", False), ("run thread", True)):
-            lateness = ladder_run_busy(seconds, workdir, busy)
+        late = [waited for lateness, waited in run_queue if lateness > 2.0]
+        figures["late>2ms"].append(len(late))
+        figures["of which cpu"].append(sum(1 for waited in late if waited > 1.0))
+        realtime = three_loops_with_busy_thread(seconds, COMMAND_SWITCH_INTERVAL_S, realtime=True)["Control"]
+        figures["rt thread p99"].append(p99(realtime))
+        figures["rt thread max"].append(max(realtime))
+        for label, busy, realtime_run in (("run idle", False, False), ("run thread", True, False),
+                                          ("run rt", True, True)):
+            lateness = ladder_run_busy(seconds, workdir, busy, realtime_run)
             figures[f"{label} p99"].append(lateness["p99_ms"])
             figures[f"{label} max"].append(lateness["max_ms"])
     return figures
@@ -341,7 +354,9 @@ def main() -> None:
         "cart p99 <= 0.5, cart max <= bare max + 1 (medians over the rounds), cart op p99 <= 0.5", 3)
     rows[5] = lambda workdir: show(
         "5. 50/5/1 Hz loops, switch 0.5 ms, with and without a CPU-busy Python thread (ms)",
-        busy_thread(rounds, seconds, workdir), "thread p99 <= 1.0 and max <= 3, in-process and under ladder run")
+        busy_thread(rounds, seconds, workdir),
+             "thread p99 <= 1.0 and max <= 3, in-process and under ladder run; 'of which cpu': late ticks "
+             "that waited > 1 ms for a CPU (run queue, not the GIL); rt: [loops.Control] realtime = true")
     rows[6] = lambda _: (
         show("6a. ~1000 dashboard writes/s, quiet machine (ms)", dashboard_writes(rounds, seconds, 0),
              "flood p99 <= idle p99 + 0.5, flood max <= idle max + 1"),

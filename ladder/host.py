@@ -26,7 +26,7 @@ from typing import Any, Callable
 from ladder.cart import build_cart, discover_loops
 from ladder.errors import CartInitError, HostStateError, StoppedDuringInitError, is_expected_failure
 from ladder.offload import ProcessWorker
-from ladder.runner import LoopRunner, error_message, thread_stack
+from ladder.runner import LoopRunner, error_message, loop_phases_ns, thread_stack
 from ladder.stats import LoopState, LoopStats
 from ladder.toasts import Toasts
 
@@ -47,6 +47,10 @@ TOAST_FLUSH_S = 1.0
 PROCESS_WORKER_STOP_S = 1.0
 #: How long :meth:`CartHost.stop` gives its ``before_shutdown`` callable (a look at the devices).
 BEFORE_SHUTDOWN_TIMEOUT_S = 0.5
+#: How long after every loop thread is waiting the schedule begins (the fastest loop's first tick).
+FIRST_TICK_LEAD_NS = 5_000_000
+#: How long the host waits for the loop threads to be set up before it begins their schedule anyway.
+THREADS_READY_TIMEOUT_S = 2.0
 
 
 def _set_thread_timer_slack(nanoseconds: int) -> bool:
@@ -186,6 +190,10 @@ class HostCore:
 class CartHost(HostCore):
     """Runs a cart's loops in real time, each on its own thread.
 
+    The loops' first ticks fall a few milliseconds after ``init()`` returned; the fastest loop's
+    ticks keep phase 0 and the others are spread across its interval (a 50/5/1 Hz cart: 0, 6.7
+    and 13.3 ms), so no two loops wake at one instant (:func:`ladder.runner.loop_phases_ns`).
+
     ``stop_grace_s``: how long a stop waits for running ticks (and for a running ``init()``)
     before it calls ``shutdown()`` anyway. ``shutdown_timeout_s``: how long ``shutdown()`` may
     run before the host gives up on it.
@@ -209,6 +217,7 @@ class CartHost(HostCore):
         )
         self.stop_grace_s = stop_grace_s
         self._stop_event = threading.Event()  # the loops and the watchdog end on it
+        self._schedule_begun = threading.Event()  # the loop threads wait for their tick grid
         self._stop_requested = threading.Event()
         self._init_settled = threading.Event()  # init() returned or raised, or a stop was asked for
         self._init_returned = threading.Event()
@@ -306,19 +315,29 @@ class CartHost(HostCore):
                 )
 
     def _start_loops(self) -> None:
-        origin = time.monotonic_ns()
         self._loops_started = True
         self._live_threads = len(self._runners)
         if not self._runners:
             self._all_done.set()
-        for runner in self._runners:
-            runner.begin(origin)
+        ready = [threading.Event() for _ in self._runners]
+        for runner, thread_ready in zip(self._runners, ready):
             thread = threading.Thread(
-                target=self._run_loop, args=(runner,), name=f"ladder-{runner.name}", daemon=True
+                target=self._run_loop, args=(runner, thread_ready), name=f"ladder-{runner.name}", daemon=True
             )
             self._threads.append(thread)
         for thread in self._threads:
             thread.start()
+        # The schedule begins once every loop thread is set up and waiting, a little ahead, so a
+        # first tick's lateness is its wake-up's, not the making of the threads (which, beside a
+        # busy thread, waits for the interpreter several times over).
+        deadline = time.monotonic() + THREADS_READY_TIMEOUT_S
+        for thread_ready in ready:
+            thread_ready.wait(max(0.0, deadline - time.monotonic()))
+        origin = time.monotonic_ns() + FIRST_TICK_LEAD_NS
+        phases = loop_phases_ns([runner.interval_ns for runner in self._runners])
+        for runner, phase in zip(self._runners, phases):
+            runner.begin(origin, phase)
+        self._schedule_begun.set()
         timeouts = [
             runner.parameters.timeout_interval
             for runner in self._runners
@@ -335,10 +354,12 @@ class CartHost(HostCore):
             ", ".join(f"{r.name} every {r.parameters.interval_ms:g} ms" for r in self._runners),
         )
 
-    def _run_loop(self, runner: LoopRunner) -> None:
+    def _run_loop(self, runner: LoopRunner, ready: threading.Event) -> None:
         runner.thread_ident = threading.get_ident()
         _set_thread_timer_slack(1)
         runner.apply_realtime()
+        ready.set()
+        self._schedule_begun.wait()
         stop = self._stop_event
         clock = time.monotonic_ns
         try:

@@ -1,8 +1,10 @@
 """One loop's tick logic, shared by the threaded host and the stepped host.
 
 Time is in integer nanoseconds on the host's clock, so a tick grid never drifts and a stepped
-clock hits due times exactly. Tick k after a (re)start at ``origin`` is due at
-``origin + k * interval``. After each tick the overrun policy picks the next tick: "queue" runs
+clock hits due times exactly. Tick k after a start at ``origin`` is due at
+``origin + phase + k * interval`` (the threaded host gives each loop a phase, see
+:func:`loop_phases_ns`; the stepped host none, so its ticks fall on the exact grid with ties
+in declaration order); after a restart at ``t``, at ``t + k * interval``. After each tick the overrun policy picks the next tick: "queue" runs
 every missed tick back to back, "skip" drops them all, N keeps at most the N most recent.
 """
 
@@ -65,6 +67,25 @@ def _log_repeats(text: str, arguments: tuple[Any, ...], kind: tuple[str, str], t
     )
 
 
+def loop_phases_ns(intervals_ns: list[int]) -> list[int]:
+    """Each loop's phase: where in the fastest loop's interval its ticks fall.
+
+    Loops whose ticks were due at one instant would wake together and wait for each other's
+    turn with the interpreter, so the slower loops' work lands on the fastest loop's wake-up
+    (measured on the reference cart: its Control ticks shared with the 5 Hz and 1 Hz loops' were
+    its latest). The fastest loop (the first declared among equals) keeps phase 0; the others, in
+    order of interval and then of declaration, are spread evenly across the fastest interval.
+    """
+    if not intervals_ns:
+        return []
+    fastest = min(intervals_ns)
+    order = sorted(range(len(intervals_ns)), key=lambda index: (intervals_ns[index], index))
+    phases = [0] * len(intervals_ns)
+    for rank, index in enumerate(order):
+        phases[index] = fastest * rank // len(intervals_ns)
+    return phases
+
+
 class LoopRunner:
     """The state of one declared loop on a host: its schedule, its logic object, its statistics."""
 
@@ -118,8 +139,9 @@ class LoopRunner:
         self.logic = logic
         return logic
 
-    def begin(self, now_ns: int) -> None:
-        self.origin_ns = now_ns
+    def begin(self, now_ns: int, phase_ns: int = 0) -> None:
+        """Start the tick grid: the first tick is due at ``now_ns + phase_ns``."""
+        self.origin_ns = now_ns + phase_ns
         self.index = 0
         self.iteration = 0
         self.state = LoopState.RUNNING

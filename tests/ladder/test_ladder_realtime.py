@@ -16,6 +16,7 @@ import time
 import pytest
 
 from ladder import CartDefinition, CartHost, LadderLogic, LoopState, use_ladder_logic
+from ladder.runner import loop_phases_ns
 
 pytestmark = pytest.mark.timing  # rates, lateness and drift of real threads
 
@@ -55,6 +56,33 @@ def test_50_hz_and_5_hz_tick_counts_after_three_seconds():
     assert stats["Control"].skipped == 0
     assert stats["Control"].overruns <= stats["Control"].ticks // 10, stats["Control"]
     assert 40 <= stats["Control"].tick_rate_hz <= 60
+
+
+def test_loop_phases_spread_the_slower_loops_across_the_fastest_interval():
+    milliseconds = 1_000_000
+    # 50/5/1 Hz: the 5 Hz loop a third of the way into the 20 ms interval, the 1 Hz two thirds
+    assert loop_phases_ns([20 * milliseconds, 200 * milliseconds, 1000 * milliseconds]) == [
+        0, 20 * milliseconds // 3, 40 * milliseconds // 3]
+    # order by interval, then by declaration: a slower loop declared first still comes later
+    assert loop_phases_ns([200 * milliseconds, 20 * milliseconds]) == [10 * milliseconds, 0]
+    assert loop_phases_ns([20 * milliseconds, 20 * milliseconds]) == [0, 10 * milliseconds]
+    assert loop_phases_ns([7]) == [0]
+    assert loop_phases_ns([]) == []
+
+
+@pytest.mark.timeout(30)
+def test_the_slower_loop_ticks_between_the_fast_loops_ticks_not_with_them():
+    before_start = time.monotonic_ns()
+    host = CartHost(TwoRates)
+    host.start()
+    try:
+        assert host.cart.battery_reached.wait(WAIT_S)
+    finally:
+        host.stop()
+    control, battery = host.runners
+    assert control.origin_ns > before_start  # the first tick is due after the threads exist
+    # half of Control's 20 ms: as 200 ms is a multiple of 20, every Battery tick is due 10 ms off one
+    assert battery.origin_ns - control.origin_ns == 10_000_000
 
 
 @pytest.mark.slow
