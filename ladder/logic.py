@@ -129,6 +129,7 @@ class LadderLogic(Generic[CartT]):
         self._ladder_runner = runner
         self._ladder_now_ms = 0.0
         self._ladder_state: dict[Hashable, Any] = {}
+        self._ladder_codes: dict[int, Any] = {}  # the code objects of the call sites, by id
         self._ladder_forks: dict[Hashable, threading.Thread] = {}
         self._ladder_process_calls: set[Hashable] = set()  # process_fork sites awaiting a result
 
@@ -145,9 +146,14 @@ class LadderLogic(Generic[CartT]):
         """The time this tick started, in milliseconds on the host's clock."""
         return self._ladder_now_ms
 
+    # A call site is the calling code object and line. It is keyed by the code's id, not the code
+    # itself, because hashing a code object hashes its contents (2 us for a loop's operation(), on
+    # every helper call); _ladder_codes keeps each code seen alive, so no id is ever reused.
     def _site(self, helper: str, key: Hashable) -> Hashable:
         caller = sys._getframe(2)
-        return (helper, caller.f_code, caller.f_lineno, key)
+        code = caller.f_code
+        self._ladder_codes[id(code)] = code
+        return (helper, id(code), caller.f_lineno, key)
 
     def _state(self, helper: str, key: Hashable, factory: Callable[[], Any]) -> Any:
         site = self._site_from_frame(helper, key)
@@ -158,7 +164,9 @@ class LadderLogic(Generic[CartT]):
 
     def _site_from_frame(self, helper: str, key: Hashable) -> Hashable:
         caller = sys._getframe(3)
-        return (helper, caller.f_code, caller.f_lineno, key)
+        code = caller.f_code
+        self._ladder_codes[id(code)] = code
+        return (helper, id(code), caller.f_lineno, key)
 
     # --- helpers ------------------------------------------------------------------------------
 
