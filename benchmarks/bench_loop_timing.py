@@ -8,7 +8,8 @@ over the rounds are printed):
 2. 1 kHz host overhead per tick: thread CPU per tick of a no-op host loop minus a bare loop's.
 3. The reference cart on its bench, simulators in their own process (``ladder bench diff_drive``):
    Control lateness p99 and max against an empty 50 Hz cart run the same way (the bare max).
-4. The same runs: Control operation p99 (the empty cart's is the baseline).
+4. The same runs: Control operation p99 (the empty cart's is the baseline). Both also with the
+   Control loop realtime (``[loops.Control] realtime = true``: SCHED_FIFO, where permitted).
 5. 50/5/1 Hz loops beside a CPU-busy Python thread, at the ``ladder`` command's 0.5 ms switch
    interval: Control p99 / max, in this process and under ``ladder run`` of a cart whose
    ``init()`` starts the busy thread; baseline the same cart under ``ladder run`` without it.
@@ -103,9 +104,9 @@ FLOOD = textwrap.dedent(
     began = time.monotonic()
     sent = 0
     while time.monotonic() - began < seconds:
-        due = began + sent / rate
-        if due > time.monotonic():
-            time.sleep(due - time.monotonic())  # paced to the asked rate
+        delay = began + sent / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)  # paced to the asked rate
         connection.request("POST", "/api/fields/v_cmd", body=json.dumps({"value": 0.1}),
                            headers={"Content-Type": "application/json", "X-Ladder-Token": token})
         reply = connection.getresponse()
@@ -161,11 +162,19 @@ def overhead_1khz(rounds: int) -> dict[str, list[float]]:
 def cart_on_bench(rounds: int, seconds: float, workdir: Path) -> dict[str, list[float]]:
     empty = workdir / "empty_cart.py"
     empty.write_text(EMPTY_CART)
+    realtime_config = workdir / "diff_drive-realtime.bench.toml"
+    realtime_config.write_text((REPO / "carts/configs/diff_drive.bench.toml").read_text()
+                               + "\n[loops.Control]\nrealtime = true\n")
     figures: dict[str, list[float]] = {key: [] for key in (
-        "bare p99", "bare max", "bare op p99", "cart p99", "cart max", "cart op p99")}
+        "bare p99", "bare max", "bare op p99", "cart p99", "cart max", "cart op p99",
+        "rt cart p99", "rt cart max", "rt cart op p99")}
     for _ in range(rounds):
         bare = run_ladder_bench(f"{empty}:EmptyCart", seconds, workdir)
         cart = run_ladder_bench("diff_drive", seconds, workdir)
+        realtime = run_ladder_bench("diff_drive", seconds, workdir, config=realtime_config)
+        figures["rt cart p99"].append(realtime["late_p99_ms"])
+        figures["rt cart max"].append(realtime["late_max_ms"])
+        figures["rt cart op p99"].append(realtime["op_p99_ms"])
         figures["bare p99"].append(bare["late_p99_ms"])
         figures["bare max"].append(bare["late_max_ms"])
         figures["bare op p99"].append(bare["op_p99_ms"])
