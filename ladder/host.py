@@ -315,7 +315,6 @@ class CartHost(HostCore):
                 )
 
     def _start_loops(self) -> None:
-        self._loops_started = True
         self._live_threads = len(self._runners)
         if not self._runners:
             self._all_done.set()
@@ -337,6 +336,7 @@ class CartHost(HostCore):
         phases = loop_phases_ns([runner.interval_ns for runner in self._runners])
         for runner, phase in zip(self._runners, phases):
             runner.begin(origin, phase)
+        self._loops_started = True  # after begin(): what sees the host running reads the origins
         self._schedule_begun.set()
         timeouts = [
             runner.parameters.timeout_interval

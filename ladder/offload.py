@@ -182,7 +182,7 @@ class ProcessWorker:
         theirs.close()
         self._process, self._connection = process, ours
         self._outbox = queue.SimpleQueue()
-        self._sender = threading.Thread(target=self._send_calls, args=(ours, self._outbox),
+        self._sender = threading.Thread(target=self._send_calls, args=(ours, self._outbox, process),
                                         name=f"{self.name}-send", daemon=True)
         receiver = threading.Thread(target=self._receive_results, args=(ours, process),
                                     name=f"{self.name}-receive", daemon=True)
@@ -190,7 +190,8 @@ class ProcessWorker:
         receiver.start()
         logger.debug("%s: worker process %s started (%s)", self.name, process.pid, START_METHOD)
 
-    def _send_calls(self, connection: Connection, outbox: queue.SimpleQueue[_Call | None]) -> None:
+    def _send_calls(self, connection: Connection, outbox: queue.SimpleQueue[_Call | None],
+                    process: multiprocessing.process.BaseProcess) -> None:
         while True:
             call = outbox.get()
             if call is None:
@@ -210,7 +211,11 @@ class ProcessWorker:
             try:
                 connection.send((call.number, call.function, pickled_args))
             except (OSError, ValueError) as error:  # the worker is gone
-                self._fail(call.number, WorkerProcessError(f"{self.name}: the worker process is gone: {error}"))
+                process.join(1.0)  # so the call says how it ended, as the receiver's sweep does
+                reason = (f"died (exit code {process.exitcode})" if process.exitcode is not None
+                          else f"is gone ({error})")
+                self._fail(call.number, WorkerProcessError(
+                    f"{self.name}: the worker process {reason} before the call ended"))
                 return
 
     def _receive_results(self, connection: Connection, process: multiprocessing.process.BaseProcess) -> None:
