@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import re
+import statistics
 import struct
 import time
 from pathlib import Path
@@ -233,6 +234,21 @@ def _heartbeat_gaps(wire: Wire, since: int) -> list[float]:
     return [later - earlier for earlier, later in zip(stamps, stamps[1:])]
 
 
+def _assert_one_stream(gaps: list[float], period_s: float) -> None:
+    """Heartbeats of one stream: a second start of the stream (an immediate beat beside the
+    running ones) is refused; a beat that left late is not, as python-can's periodic sender
+    sends each beat at its due time or, when late, at once: a late beat is followed by the next
+    one on time (the two gaps add up to two periods) or, when it was a whole period late, at once
+    (a gap under 1 ms after a gap over 1.5 periods)."""
+    for index, gap in enumerate(gaps):
+        if gap >= 0.35 * period_s:
+            continue
+        before = gaps[index - 1] if index else None
+        caught_up = before is not None and (
+            abs(before + gap - 2 * period_s) < 0.005 or (gap < 0.001 and before > 1.5 * period_s))
+        assert caught_up, f"two heartbeats {gap * 1000:.1f} ms apart, not a late beat: {gaps}"
+
+
 @pytest.mark.parametrize("reset", [None, NMT_RESET_COMMUNICATION, NMT_RESET_NODE],
                          ids=["power-on", "reset-communication", "reset-node"])
 def test_one_heartbeat_stream_when_0x1017_is_written_right_after_the_bootup(simulation, wire, monkeypatch, reset):
@@ -254,13 +270,14 @@ def test_one_heartbeat_stream_when_0x1017_is_written_right_after_the_bootup(simu
     time.sleep(1.0)  # a window to count heartbeats in, not synchronisation
     gaps = _heartbeat_gaps(wire, beats)
     assert len(gaps) >= 4, gaps
-    assert min(gaps) > 0.35 * period_ms / 1000, f"two heartbeats {min(gaps) * 1000:.1f} ms apart: {gaps}"
+    _assert_one_stream(gaps, period_ms / 1000)
     # and later writes of 0x1017 restart the one stream at the new period
     sdo_write(wire, 0x1017, 0, struct.pack("<H", 2 * period_ms))
     beats = wire.mark()
     time.sleep(1.0)
     gaps = _heartbeat_gaps(wire, beats)
-    assert gaps and min(gaps) > period_ms / 1000, gaps
+    assert gaps and statistics.median(gaps) > 1.5 * period_ms / 1000, gaps
+    _assert_one_stream(gaps, 2 * period_ms / 1000)
 
 
 # -- PDO rules ----------------------------------------------------------------------------------
