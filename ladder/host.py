@@ -21,10 +21,14 @@ import signal
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from ladder.cart import build_cart, discover_loops
-from ladder.errors import CartInitError, HostStateError, StoppedDuringInitError, is_expected_failure
+from ladder.errors import (
+    CartInitError, FieldValueError, HostStateError, StoppedDuringInitError, is_expected_failure,
+)
+from ladder.fields import FieldKind, fields_of
 from ladder.offload import ProcessWorker
 from ladder.runner import LoopRunner, error_message, loop_phases_ns, thread_stack
 from ladder.stats import LoopState, LoopStats
@@ -62,8 +66,23 @@ def _set_thread_timer_slack(nanoseconds: int) -> bool:
         return False
 
 
+#: Where a write from outside the loops came from (:attr:`FieldWrite.source`); others are allowed.
+WRITE_SOURCES = ("dashboard", "script", "scenario", "api", "fleet", "replay", "test")
+
+
+@dataclass(frozen=True)
+class FieldWrite:
+    """One write of an upper IO field from outside the loops, as the host applied it."""
+
+    name: str
+    value: Any  # as the field's type, after its rules (IOField.coerce)
+    previous: Any
+    source: str  # who wrote it: one of WRITE_SOURCES, or a name of the caller's own
+    time_ns: int  # the host's clock when the value was set (monotonic; the stepped host's fake clock)
+
+
 class HostCore:
-    """What both hosts share: the cart's lifecycle, toasts and statistics."""
+    """What both hosts share: the cart's lifecycle, writes from outside, toasts and statistics."""
 
     def __init__(
         self,
@@ -103,6 +122,11 @@ class HostCore:
         self.stop_faults: list[str] = []
         #: Threads the host gave up waiting for (a stuck tick, init() or shutdown()); they run on.
         self.abandoned_threads: list[threading.Thread] = []
+        self._upper_fields = {
+            field.name: field for field in fields_of(cart_class) if field.kind is FieldKind.UPPER_IO
+        }
+        self._write_lock = threading.Lock()
+        self._write_listeners: list[Callable[[FieldWrite], Any]] = []
 
     @property
     def runners(self) -> list[LoopRunner]:
@@ -171,6 +195,48 @@ class HostCore:
             self.stop_faults.append(f"shutdown() failed: {error_message(error)}")
             logger.error("cart %s: shutdown() failed: %s", name, error_message(error), exc_info=error)
             self.toasts.post(f"shutdown() failed: {error_message(error)}", None, level="error")
+
+    def write_field(self, name: str, value: Any, *, source: str, parse_text: bool = False) -> FieldWrite:
+        """Write an upper IO field from outside the loops (dashboard, script, scenario, fleet link).
+
+        The value is checked with the field's rules (:meth:`IOField.coerce`; ``parse_text`` reads
+        a string as the field's type, for text sources) and set on the cart; every write listener
+        is told. Raises :class:`FieldValueError` for a field that is not upper IO or a value its
+        rules refuse, and :class:`HostStateError` before ``start()`` built the cart; either way
+        nothing changes.
+        """
+        field = self._upper_fields.get(name)
+        if field is None:
+            raise FieldValueError(name, value, f"not an upper_io field of {self.cart_class.__name__} "
+                                               f"(upper_io: {', '.join(self._upper_fields) or 'none'})")
+        checked = field.coerce(value, parse_text=parse_text)
+        cart = self.cart
+        if cart is None:
+            raise HostStateError(f"cart {self.cart_class.__name__} is not started yet; field {name!r} is unchanged")
+        with self._write_lock:
+            previous = getattr(cart, name)
+            setattr(cart, name, checked)
+            write = FieldWrite(name, checked, previous, source, self._clock_ns())
+            listeners = list(self._write_listeners)
+        for listener in listeners:
+            try:
+                listener(write)
+            except Exception:  # noqa: BLE001 - a listener's failure is its own; the write stands
+                logger.exception("cart %s: a write listener failed on %s", self.cart_class.__name__, name)
+        return write
+
+    def add_write_listener(self, listener: Callable[[FieldWrite], Any]) -> Callable[[], None]:
+        """Call ``listener(write)`` after every :meth:`write_field`, on the writer's thread (keep it
+        short); returns a function that removes it."""
+        with self._write_lock:
+            self._write_listeners.append(listener)
+
+        def remove() -> None:
+            with self._write_lock:
+                if listener in self._write_listeners:
+                    self._write_listeners.remove(listener)
+
+        return remove
 
     def stats(self) -> dict[str, LoopStats]:
         """Per-loop statistics keyed by the loop class's name; readable before, while and after."""

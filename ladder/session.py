@@ -209,14 +209,11 @@ def check_script(cart_class: type, script: Sequence[Any], source: str) -> None:
 def run_script(host: CartHost, script: Sequence[Any], started: float, stop: threading.Event,
                recording: Any = None) -> None:
     """Write a bench script's values into the cart at their times (until ``stop`` is set)."""
-    fields = {field.name: field for field in fields_of(host.cart_class)}
     for index, step in enumerate(script):
         if stop.wait(max(0.0, started + step.at_s - time.monotonic())):
             return
-        # Checked by check_script before the host started; coerce gives each value the field's type.
-        values = {name: fields[name].coerce(value, parse_text=False) for name, value in step.set.items()}
-        for name, value in values.items():
-            setattr(host.cart, name, value)
+        # Checked by check_script before the host started.
+        values = {name: host.write_field(name, value, source="script").value for name, value in step.set.items()}
         text = ", ".join(f"{name} = {value!r}" for name, value in values.items())
         logger.info("bench script at %.1f s: %s", step.at_s, text)
         if recording is not None:

@@ -51,7 +51,7 @@ from ladder.dashboard.snapshot import (
     plotted_fields,
     sample_host,
 )
-from ladder.errors import LadderError
+from ladder.errors import HostStateError, LadderError
 from ladder.fields import FieldKind, fields_of
 from ladder.toasts import Toast
 
@@ -586,21 +586,20 @@ class DashboardServer:
             )
         try:
             raw = await self._read_body(request, name)
-            value = field.coerce(_value_in_body(raw, request.charset, name))
+            value = _value_in_body(raw, request.charset, name)
+            write = self.host.write_field(name, value, source="dashboard", parse_text=True)
         except _BadBody as problem:
             return _refuse(problem.status, str(problem))
+        except HostStateError as error:
+            return _refuse(409, str(error))
         except (ValueError, TypeError, ArithmeticError) as error:
             message = str(error) or type(error).__name__
             return _refuse(400, message if repr(name) in message else f"field {name!r}: {message}")
-        cart = self.host.cart
-        if cart is None:
-            return _refuse(409, f"cart {cart_name} is not started yet; field {name!r} is unchanged")
-        previous = getattr(cart, name)
-        setattr(cart, name, value)
         written = time.time()  # samples taken from now on read the new value
-        logger.info("dashboard: cart %s field %s set to %r (was %r)", cart_name, name, value, previous)
+        logger.info("dashboard: cart %s field %s set to %r (was %r)", cart_name, name, write.value, write.previous)
         return web.json_response(
-            {"field": name, "value": plain_value(value), "previous": plain_value(previous), "time": written},
+            {"field": name, "value": plain_value(write.value), "previous": plain_value(write.previous),
+             "time": written},
             dumps=_encode,
         )
 

@@ -42,7 +42,6 @@ class _StepRunner:
         self.timeline = timeline
         self.reports = reports
         self.stop_event = threading.Event()
-        self.fields = {f.name: f for f in fields_of(host.cart_class)}
         actions: list[tuple[float, int, int, Step, str]] = []
         for order, step in enumerate(scenario.steps):
             actions.append((step.at_s, 0, order, step, "step"))
@@ -77,9 +76,8 @@ class _StepRunner:
         timeline.step_times[step.number] = anchor
         self.reports[step.number].ran_at_s = anchor
         if step.set:
-            values = {name: self.fields[name].coerce(value, parse_text=False) for name, value in step.set.items()}
-            for name, value in values.items():
-                setattr(self.host.cart, name, value)
+            values = {name: self.host.write_field(name, value, source="scenario").value
+                      for name, value in step.set.items()}
             timeline.add_event(TimelineEvent(timeline.since_origin(time.monotonic()), step.number, "set",
                                              ", ".join(f"{name} = {value!r}" for name, value in values.items()),
                                              {"values": values}))

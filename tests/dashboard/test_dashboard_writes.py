@@ -199,7 +199,7 @@ def test_any_coerce_failure_is_a_400_naming_the_field(stepped, http, monkeypatch
     host, server = stepped
     field = type(host.cart).__dict__["gear"]
 
-    def overflowing(value):
+    def overflowing(value, **_options):
         return int(float("inf"))
 
     monkeypatch.setattr(field, "coerce", overflowing)
