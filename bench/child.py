@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from typing import Any
 
-from bench.config import SIMULATOR_KINDS, SimulatorSettings, bench_keys_markdown, read_bench_settings
+from bench.config import SimulatorSettings, bench_keys_markdown, read_bench_settings, settings_type_of
 from bench.peers import StartedSimulator, start_simulators
 from drivers.base import DriverError
 from drivers.config import (
@@ -133,7 +133,11 @@ class _ControlChannel:
 
 
 def _parse_spec_simulator(entry: Mapping[str, Any]) -> SimulatorSettings:
-    return settings_from_mapping(SIMULATOR_KINDS[entry["kind"]], entry, "simulator spec")
+    settings_type = settings_type_of(entry["kind"])
+    if settings_type is None:
+        raise ConfigError("simulator spec", "kind", f"no simulator kind {entry['kind']!r} in this process "
+                                                    "(a plugin kind must be in the ladder.bench_simulators entry points)")
+    return settings_from_mapping(settings_type, entry, "simulator spec")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

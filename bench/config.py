@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
+from bench.kinds import plugin_kind_names, simulator_kind
 from drivers.canbus import CanBusSettings
 from drivers.config import (
     KEY_TABLE_HEADER,
@@ -20,6 +21,7 @@ from drivers.config import (
     settings_from_mapping,
     settings_key_rows,
 )
+from ladder.errors import LadderError
 from ladder.fields import short_repr
 
 logger = logging.getLogger("ladder.bench")
@@ -174,7 +176,23 @@ SIMULATOR_KINDS: dict[str, type] = {
     "modbus": ModbusSimulatorSettings,
     "serial": SerialSimulatorSettings,
 }
-SimulatorSettings = CanOpenSimulatorSettings | ModbusSimulatorSettings | SerialSimulatorSettings
+#: A simulator's settings: a built-in kind's, or a plugin kind's own dataclass (:mod:`bench.kinds`).
+SimulatorSettings = CanOpenSimulatorSettings | ModbusSimulatorSettings | SerialSimulatorSettings | Any
+
+
+def settings_type_of(kind: Any) -> type | None:
+    """The settings dataclass of simulator kind ``kind``: built-in, else a plugin's; None for none."""
+    if not isinstance(kind, str):
+        return None
+    if kind in SIMULATOR_KINDS:
+        return SIMULATOR_KINDS[kind]
+    plugin = simulator_kind(kind)
+    return None if plugin is None else plugin.settings
+
+
+def known_kinds() -> list[str]:
+    """Every simulator kind a ``[[bench.simulator]]`` entry may name now."""
+    return [*SIMULATOR_KINDS, *plugin_kind_names()]
 
 
 @dataclass(frozen=True)
@@ -237,10 +255,13 @@ def read_bench_settings(
         if not isinstance(entry, Mapping):
             raise ConfigError(where, None, f"expected a table, got {short_repr(entry)}")
         kind = entry.get("kind")
-        settings_type = SIMULATOR_KINDS.get(kind) if isinstance(kind, str) else None
+        try:
+            settings_type = settings_type_of(kind)
+        except LadderError as error:  # a plugin kind's entry point that does not load
+            raise ConfigError(where, "kind", str(error)) from None
         if settings_type is None:
             raise ConfigError(where, "kind", f"unknown simulator {short_repr(kind)} "
-                                             f"(known: {', '.join(SIMULATOR_KINDS)})")
+                                             f"(known: {', '.join(known_kinds())})")
         simulator = settings_from_mapping(settings_type, entry, where)
         if isinstance(simulator, CanOpenSimulatorSettings):
             CanBusSettings.from_mapping(simulator.bus, f"{where}.bus")
@@ -272,8 +293,11 @@ def expected_values(settings: BenchSettings) -> dict[str, dict[str, Any]]:
                 values[simulator.name] = {"host": simulator.host, "port": simulator.port or 1502}
             else:
                 values[simulator.name] = {"serial_port": f"/tmp/ladder-bench/{simulator.name}-driver"}
-        else:
+        elif isinstance(simulator, SerialSimulatorSettings):
             values[simulator.name] = {"port": f"/tmp/ladder-bench/{simulator.name}-driver"}
+        else:
+            plugin = simulator_kind(simulator.kind)
+            values[simulator.name] = dict(plugin.placeholder_values(simulator)) if plugin is not None else {}
     return values
 
 

@@ -8,7 +8,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from bench.faults import DEVICE_FAULTS, Device
+from bench.faults import Device, device_faults
 from drivers.serial.protocol import AXIS_CLOSED_LOOP
 
 logger = logging.getLogger("ladder.bench")
@@ -27,7 +27,7 @@ class SimulatorControl:
         """Carry out a fault checked by :meth:`BenchVocabulary.check_fault` (``device`` is the
         device's own name, without the simulator)."""
         target = self.devices[device]
-        if kind not in DEVICE_FAULTS[target.kind]:
+        if kind not in device_faults(target.kind):
             raise ValueError(f"{target.full_name} (a {target.kind}) has no fault {kind!r}")
         self._apply(target, kind, arguments)
         logger.info("fault %s on %s%s", kind, target.full_name,

@@ -50,49 +50,19 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from bench.kinds import (
+    BUILT_IN_DEVICE_KINDS,
+    REQUIRED,
+    Argument,
+    Device,
+    DeviceKind,
+    FaultKind,
+    device_kind,
+    simulator_kind,
+)
 from drivers.config import ConfigError, Range, key_text
 
 logger = logging.getLogger("ladder.bench")
-
-REQUIRED: Any = object()
-
-
-@dataclass(frozen=True)
-class Argument:
-    """One argument of a fault: its type, default (or required), allowed values."""
-
-    name: str
-    type: type
-    default: Any = REQUIRED
-    range: Range | None = None
-    choices: tuple[Any, ...] = ()
-    help: str = ""
-
-    def describe(self) -> str:
-        text = f"{self.name} ({self.type.__name__}"
-        if self.default is not REQUIRED:
-            text += f", default {self.default!r}"
-        if self.choices:
-            text += f", one of {', '.join(map(repr, self.choices))}"
-        elif self.range is not None:
-            text += f", {self.range.describe()}"
-        return text + ")"
-
-
-@dataclass(frozen=True)
-class FaultKind:
-    """A fault a device kind can be given; ``ends`` names the fault that undoes it."""
-
-    name: str
-    help: str
-    arguments: tuple[Argument, ...] = ()
-    ends: str | None = None
-
-    def describe(self) -> str:
-        arguments = f" ({', '.join(argument.describe() for argument in self.arguments)})" if self.arguments else ""
-        ends = f"; ended by {self.ends}" if self.ends else ""
-        return f"{self.name}{arguments}: {self.help}{ends}"
-
 
 _CODE_16 = Range(0, 0xFFFF)
 _PERCENT = Range(0, 100)
@@ -222,21 +192,47 @@ DEVICE_KEYS: dict[str, tuple[str, ...]] = {
 }
 #: What a device's velocities are in: motor rpm for every kind.
 VELOCITY_UNIT = "rpm"
+#: Per device kind, the units of its observed keys that have one.
+DEVICE_UNITS: dict[str, dict[str, str]] = {
+    "canopen drive": {"commanded_velocity": VELOCITY_UNIT, "actual_velocity": VELOCITY_UNIT},
+    "canopen bms": {"state_of_charge": "%", "voltage": "V"},
+    "modbus server": {"delay_ms": "ms"},
+    "modbus drive": {"commanded_velocity": VELOCITY_UNIT, "actual_velocity": VELOCITY_UNIT},
+    "modbus servo": {"target": "counts", "position": "counts", "target_deg": "deg", "position_deg": "deg"},
+    "modbus bms": {"state_of_charge": "%", "voltage": "V"},
+    "serial controller": {},
+    "serial axis": {"commanded_velocity": VELOCITY_UNIT, "actual_velocity": VELOCITY_UNIT},
+}
+assert set(DEVICE_FAULTS) == set(DEVICE_KEYS) == set(DEVICE_UNITS) == set(BUILT_IN_DEVICE_KINDS)
 
 
-@dataclass(frozen=True)
-class Device:
-    """One simulated device: ``simulator:name``, its kind, other names it answers to."""
+def _plugin_device_kind(kind: str) -> DeviceKind:
+    described = device_kind(kind)
+    if described is None:
+        raise KeyError(f"no device kind {kind!r} (built-in: {', '.join(BUILT_IN_DEVICE_KINDS)}; "
+                       "plugin kinds: none has it)")
+    return described
 
-    simulator: str
-    name: str
-    kind: str
-    aliases: tuple[str, ...] = ()
-    detail: dict[str, Any] = field(default_factory=dict)  # node_id, units, ...
 
-    @property
-    def full_name(self) -> str:
-        return f"{self.simulator}:{self.name}"
+def device_faults(kind: str) -> dict[str, FaultKind]:
+    """The faults of device kind ``kind``, built-in or a plugin simulator kind's."""
+    if kind in DEVICE_FAULTS:
+        return DEVICE_FAULTS[kind]
+    return {fault.name: fault for fault in _plugin_device_kind(kind).faults}
+
+
+def device_keys(kind: str) -> tuple[str, ...]:
+    """The observed keys of device kind ``kind``, built-in or a plugin simulator kind's."""
+    if kind in DEVICE_KEYS:
+        return DEVICE_KEYS[kind]
+    return tuple(_plugin_device_kind(kind).keys)
+
+
+def device_units(kind: str) -> dict[str, str]:
+    """The units of device kind ``kind``'s observed keys (those that have one)."""
+    if kind in DEVICE_UNITS:
+        return DEVICE_UNITS[kind]
+    return dict(_plugin_device_kind(kind).units)
 
 
 @dataclass(frozen=True)
@@ -317,7 +313,8 @@ def devices_of(settings: Any, cart_config: Mapping[str, Any]) -> list[Device]:
         return [Device(settings.name, "controller", "serial controller"),
                 Device(settings.name, "axis0", "serial axis", ("0",), {"motor": 0}),
                 Device(settings.name, "axis1", "serial axis", ("1",), {"motor": 1})]
-    return []
+    plugin = simulator_kind(settings.kind)
+    return [] if plugin is None else list(plugin.devices(settings, cart_config))
 
 
 class BenchVocabulary:
@@ -354,7 +351,7 @@ class BenchVocabulary:
     def check_key(self, device_text: Any, key: Any, where: str) -> tuple[str, str]:
         """(full device name, key) for an observed key; a ConfigError listing the device's keys."""
         device = self.device(device_text, where)
-        keys = DEVICE_KEYS[device.kind]
+        keys = device_keys(device.kind)
         if key not in keys:
             raise ConfigError(where, "key", f"{device.full_name} (a {device.kind}) has no key {key!r} "
                                             f"(keys: {', '.join(keys)})")
@@ -372,9 +369,9 @@ class BenchVocabulary:
                 raise ConfigError(where, "device", f"expected a device name, got {device!r}")
             target = self._named(simulator, str(device), where, "device")
         else:
-            able = [d for d in candidates if isinstance(kind, str) and kind in DEVICE_FAULTS[d.kind]]
+            able = [d for d in candidates if isinstance(kind, str) and kind in device_faults(d.kind)]
             if not able:
-                offered = "; ".join(f"{d.full_name}: {', '.join(DEVICE_FAULTS[d.kind])}" for d in candidates)
+                offered = "; ".join(f"{d.full_name}: {', '.join(device_faults(d.kind))}" for d in candidates)
                 raise ConfigError(where, "kind", f"no device of simulator {simulator!r} has a fault {kind!r} "
                                                  f"(faults: {offered})")
             if len(able) > 1:
@@ -382,7 +379,7 @@ class BenchVocabulary:
                 raise ConfigError(where, "device", f"several devices of simulator {simulator!r} take fault "
                                                    f"{kind!r}: name one (devices: {offered})")
             target = able[0]
-        faults = DEVICE_FAULTS[target.kind]
+        faults = device_faults(target.kind)
         if not isinstance(kind, str) or kind not in faults:
             raise ConfigError(where, "kind", f"{target.full_name} (a {target.kind}) has no fault {kind!r} "
                                              f"(faults: {', '.join(faults)})")
@@ -394,7 +391,12 @@ class BenchVocabulary:
         """Device values a timeline picture shows when the scenario names none: the drives'
         commanded velocities."""
         return [f"{device.full_name}.commanded_velocity" for device in self.devices.values()
-                if "commanded_velocity" in DEVICE_KEYS[device.kind] and device.detail.get("motor", 0) == 0]
+                if "commanded_velocity" in device_keys(device.kind) and device.detail.get("motor", 0) == 0]
+
+    def units(self) -> dict[str, str]:
+        """``SIM:DEVICE.key`` -> unit, for every observed key that has one (the picture groups by it)."""
+        return {f"{device.full_name}.{key}": unit for device in self.devices.values()
+                for key, unit in device_units(device.kind).items()}
 
     def describe(self) -> str:
         """Every device with its faults and keys, as the scenario guide lists them."""
@@ -402,8 +404,8 @@ class BenchVocabulary:
         for device in self.devices.values():
             aliases = f" (also {', '.join(device.aliases)})" if device.aliases else ""
             lines.append(f"{device.full_name}{aliases}: a {device.kind}")
-            lines += [f"  fault {fault.describe()}" for fault in DEVICE_FAULTS[device.kind].values()]
-            lines.append(f"  keys: {', '.join(DEVICE_KEYS[device.kind])}")
+            lines += [f"  fault {fault.describe()}" for fault in device_faults(device.kind).values()]
+            lines.append(f"  keys: {', '.join(device_keys(device.kind))}")
         return "\n".join(lines)
 
 

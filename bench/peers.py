@@ -32,6 +32,7 @@ from bench.config import (
 )
 from bench.control import CanOpenControl, ModbusControl, SerialControl, SimulatorControl
 from bench.faults import BenchVocabulary, devices_of
+from bench.kinds import StartedSimulator, registered_by_entry_point, simulator_kind
 from drivers.base import DriverError
 from drivers.canbus import CanBusSettings
 
@@ -66,19 +67,6 @@ def control_message(line: str) -> dict[str, Any] | None:
     except ValueError:
         return None
     return message if isinstance(message, dict) else None
-
-
-class StartedSimulator:
-    """One running simulator: what the cart needs to reach it, how to stop it, how to watch it."""
-
-    def __init__(self, name: str, values: dict[str, Any], stop: Any, watch: Any = None,
-                 control: SimulatorControl | None = None) -> None:
-        self.name = name
-        self.values = values
-        self.stop = stop
-        self.watch = watch  # () -> {drive name: (enabled, command)} for tracing
-        self.on_change: Any = None  # set by the tracer: called with watch()'s values on a write
-        self.control = control  # faults and observation (bench.faults)
 
 
 def _start_canopen(settings: CanOpenSimulatorSettings, workdir: str, cart_config: Mapping[str, Any],
@@ -245,6 +233,26 @@ def _start_serial(settings: SerialSimulatorSettings, workdir: str, cart_config: 
 _STARTERS = {"canopen": _start_canopen, "modbus": _start_modbus, "serial": _start_serial}
 
 
+def _start_plugin_kind(settings: Any, workdir: str, cart_config: Mapping[str, Any]) -> StartedSimulator:
+    kind = simulator_kind(settings.kind)
+    if kind is None:
+        raise DriverError(f"simulator {settings.name}: no simulator kind {settings.kind!r} is known in this process")
+    started = kind.start(settings, workdir, cart_config)
+    if not isinstance(started, StartedSimulator):
+        raise DriverError(f"simulator {settings.name}: the {settings.kind} kind's start() returned "
+                          f"{type(started).__name__}, not a bench.kinds.StartedSimulator")
+    return started
+
+
+def _runs_in_child(simulator: Any) -> bool:
+    """Whether a simulator may go to the child process: a built-in kind's own rule, or a plugin
+    kind from the entry point group that says it may."""
+    if simulator.kind in _STARTERS:
+        return not simulator.needs_cart_process
+    kind = simulator_kind(simulator.kind)
+    return kind is not None and kind.separate_process and registered_by_entry_point(simulator.kind)
+
+
 def start_simulators(simulators: Sequence[SimulatorSettings], workdir: str, cart_config: Mapping[str, Any],
                      hubs: Sequence[str] = ()) -> list[StartedSimulator]:
     """Start each simulator; ``hubs``: the CANopen simulators whose virtual bus a CAN hub carries
@@ -254,8 +262,10 @@ def start_simulators(simulators: Sequence[SimulatorSettings], workdir: str, cart
         for simulator in simulators:
             if isinstance(simulator, CanOpenSimulatorSettings) and simulator.name in hubs:
                 started.append(_start_canopen(simulator, workdir, cart_config, served=True))
-            else:
+            elif simulator.kind in _STARTERS:
                 started.append(_STARTERS[simulator.kind](simulator, workdir, cart_config))  # type: ignore[arg-type]
+            else:
+                started.append(_start_plugin_kind(simulator, workdir, cart_config))
     except BaseException:
         for running in reversed(started):
             running.stop()
@@ -298,8 +308,10 @@ class BenchPeers:
         for simulator in self.settings.simulators:
             if mode == "cart":
                 local.append(simulator)
-            elif not simulator.needs_cart_process:
+            elif _runs_in_child(simulator):
                 remote.append(simulator)
+            elif simulator.kind not in _STARTERS:
+                local.append(simulator)  # a plugin kind the child process could not find, or that asks not to
             elif isinstance(simulator, CanOpenSimulatorSettings) and simulator.reached_by_placeholder(self.cart_config):
                 vcan = cross_process_can_bus()
                 if vcan is not None:
