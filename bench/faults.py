@@ -389,9 +389,11 @@ class BenchVocabulary:
 
     def default_series(self) -> list[str]:
         """Device values a timeline picture shows when the scenario names none: the drives'
-        commanded velocities."""
-        return [f"{device.full_name}.commanded_velocity" for device in self.devices.values()
-                if "commanded_velocity" in device_keys(device.kind) and device.detail.get("motor", 0) == 0]
+        commanded velocities and CiA 402 states."""
+        series = [f"{device.full_name}.commanded_velocity" for device in self.devices.values()
+                  if "commanded_velocity" in device_keys(device.kind) and device.detail.get("motor", 0) == 0]
+        return series + [f"{device.full_name}.cia402_state" for device in self.devices.values()
+                         if "cia402_state" in device_keys(device.kind)]
 
     def units(self) -> dict[str, str]:
         """``SIM:DEVICE.key`` -> unit, for every observed key that has one (the picture groups by it)."""

@@ -5,7 +5,9 @@ marks) and panels (the cart's fields by unit, the devices' values, true/false st
 panel of each loop's tick lateness: what the recording holds beyond a scenario's timeline.
 
 Series by default: the cart's upper IO numbers and the lower IO numbers in the same units, the
-devices' commanded velocities (when a bench recorded them) and every loop's lateness. ``--fields``
+lower IO true/false and text fields (drawn as state bands), the devices' commanded velocities and
+CiA 402 states (when a bench recorded them) and every loop's lateness. Numbers go on a panel per
+unit: the fields' recorded units, a device key's from its name (velocities rpm, ``*_deg`` deg). ``--fields``
 names others: field names, ``SIM:DEVICE.key``, ``loop:LOOP.lateness_ms`` / ``.duration_ms``,
 shell-style patterns (``'can:*.commanded_velocity'``, ``'loop:*'``) too.
 """
@@ -16,10 +18,11 @@ import argparse
 import fnmatch
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from ladder.errors import LadderError
 from ladder.recording.reader import RecordingData, read_recording
-from ladder.scenario.plot import draw_timeline
+from ladder.scenario.plot import draw_timeline, timeline_figure
 
 
 def default_series(data: RecordingData) -> list[str]:
@@ -28,8 +31,10 @@ def default_series(data: RecordingData) -> list[str]:
     commanded_units = {item.get("unit") for item in numbers if item.get("kind") == "upper_io"}
     series = [item["name"] for item in numbers if item.get("kind") == "upper_io"
               or (item.get("kind") == "lower_io" and item.get("unit") in commanded_units)]
-    series += sorted(name for name in data.timeline.series
-                     if ":" in name and not name.startswith("loop:") and name.endswith(".commanded_velocity"))
+    series += [item["name"] for item in data.fields
+               if item.get("kind") == "lower_io" and item.get("type") in ("bool", "str")]
+    series += sorted(name for name in data.timeline.series if ":" in name and not name.startswith("loop:")
+                     and name.endswith((".commanded_velocity", ".cia402_state")))
     series += [f"loop:{name}.lateness_ms" for name in data.loops]
     return series
 
@@ -50,14 +55,9 @@ def chosen_series(data: RecordingData, names: Sequence[str] | None) -> list[str]
     return chosen
 
 
-def plot_recording(
-    data: RecordingData, output: str | Path, series: Sequence[str] | None = None,
-    start_s: float | None = None, end_s: float | None = None,
-) -> Path:
-    """Draw ``data`` to the PNG file ``output``; returns its path."""
-    output = Path(output)
-    if output.suffix.lower() != ".png":
-        raise LadderError(f"-o {str(output)!r}: expected a file name ending in .png")
+def _drawing(data: RecordingData, series: Sequence[str] | None, start_s: float | None,
+             end_s: float | None) -> dict[str, Any]:
+    """What the picture of ``data`` is drawn from: the timeline, series, units, window and title."""
     names = chosen_series(data, series)
     window = ""
     if start_s is not None or end_s is not None:
@@ -66,12 +66,27 @@ def plot_recording(
              f"{window}, {len(data.parts)} part(s)")
     if data.problems:
         title += "\n" + "; ".join(data.problems)[:160]
-    return draw_timeline(
-        data.timeline, output, names, units=data.units,
-        start_s=start_s if start_s is not None else 0.0,
-        end_s=end_s if end_s is not None else data.duration_s,
-        title=title,
-    )
+    return {"timeline": data.timeline, "series_names": names, "units": data.units,
+            "start_s": start_s if start_s is not None else 0.0,
+            "end_s": end_s if end_s is not None else data.duration_s, "title": title}
+
+
+def recording_figure(data: RecordingData, series: Sequence[str] | None = None,
+                     start_s: float | None = None, end_s: float | None = None) -> Any:
+    """The picture of ``data`` as a matplotlib figure (what :func:`plot_recording` saves)."""
+    return timeline_figure(**_drawing(data, series, start_s, end_s))
+
+
+def plot_recording(
+    data: RecordingData, output: str | Path, series: Sequence[str] | None = None,
+    start_s: float | None = None, end_s: float | None = None,
+) -> Path:
+    """Draw ``data`` to the PNG file ``output``; returns its path."""
+    output = Path(output)
+    if output.suffix.lower() != ".png":
+        raise LadderError(f"-o {str(output)!r}: expected a file name ending in .png")
+    drawing = _drawing(data, series, start_s, end_s)
+    return draw_timeline(drawing.pop("timeline"), output, drawing.pop("series_names"), **drawing)
 
 
 def add_plot_command(commands: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -115,7 +115,8 @@ class ScenarioResult:
         held = sum(item.passed for item in self.expectations)
         self.plot_path = draw_timeline(
             self.timeline, path, chosen_series(scenario),
-            units={field.name: field.unit for field in fields_of(scenario.cart_class)},
+            units={**getattr(scenario.vocabulary, "units", dict)(),
+                   **{field.name: field.unit for field in fields_of(scenario.cart_class)}},
             end_s=scenario.duration_s,
             title=f"{scenario.name}\n{verdict}: {held}/{len(self.expectations)} expectations held; "
                   f"seed {scenario.seed}",
