@@ -5,8 +5,9 @@ types), never a cart. ``ladder`` reaches it through the ``ladder.bench`` entry p
 so third-party carts and their bench configs use it unchanged. Its rooms: :mod:`bench.config` (the
 ``[bench]`` table, its placeholders, the generated key table), :mod:`bench.peers` (where the
 simulators run, and :class:`BenchPeers`), :mod:`bench.child` (the child process and its control
-channel), :mod:`bench.faults` (the vocabulary of faults and observed keys) and
-:mod:`bench.control` (faults carried out, devices read).
+channel), :mod:`bench.faults` (the vocabulary of faults and observed keys),
+:mod:`bench.control` (faults carried out, devices read) and :mod:`bench.kinds` (simulator kinds
+of a plugin's own: ``register_simulator_kind`` or the ``ladder.bench_simulators`` entry point group).
 
 A bench config is a cart's deployment config pointed at simulated drives, plus a ``[bench]``
 table saying which simulators to start and, optionally, a script of upper IO writes::
