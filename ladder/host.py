@@ -99,8 +99,8 @@ class HostCore:
             )
         self.cart_class = cart_class
         self.config = config
-        self.toasts = toasts
-        self.cart: Any = None
+        self._toasts = toasts
+        self._cart: Any = None
         self._clock_ns = clock_ns
         self._runners = [
             LoopRunner(loop_class, parameters, cart_class.__name__, toasts, clock_ns)
@@ -129,7 +129,24 @@ class HostCore:
         self._write_listeners: list[Callable[[FieldWrite], Any]] = []
 
     @property
+    def cart(self) -> Any:
+        """The cart instance the loops run on, None before start(); its IO fields are attributes.
+
+        Write its upper IO fields from outside the loops with :meth:`write_field`."""
+        return self._cart
+
+    @cart.setter
+    def cart(self, cart: Any) -> None:
+        self._cart = cart
+
+    @property
+    def toasts(self) -> Toasts:
+        """The host's toasts: ``subscribe(callback)`` for each one, ``recent()`` for the latest."""
+        return self._toasts
+
+    @property
     def runners(self) -> list[LoopRunner]:
+        """Each loop's runner, in declaration order (its ``name``, ``state`` and ``logic``: the loop object)."""
         return list(self._runners)
 
     def _claim_start(self) -> None:

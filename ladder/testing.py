@@ -17,25 +17,13 @@ from typing import Any
 
 from ladder.errors import HostStateError
 from ladder.host import PROCESS_WORKER_STOP_S, HostCore
-from ladder.runner import NANOSECONDS_PER_MS, LoopRunner
+from ladder.runner import NANOSECONDS_PER_MS
 from ladder.scenario import ScenarioResult, load_scenario, run_scenario
 from ladder.stats import LoopState
 from ladder.toasts import Toasts
 
 
 __all__ = ["ScenarioResult", "SteppedHost", "load_scenario", "run_scenario"]
-
-
-def _instance_attribute(name: str, doc: str) -> property:
-    """A plain instance attribute (read and assigned as one) that ``help()`` lists with ``doc``."""
-
-    def read(host: Any) -> Any:
-        return host.__dict__.get(name)
-
-    def write(host: Any, value: Any) -> None:
-        host.__dict__[name] = value
-
-    return property(read, write, doc=doc)
 
 
 class SteppedHost(HostCore):
@@ -45,23 +33,11 @@ class SteppedHost(HostCore):
     cart's fields are read and written directly on ``cart``; ``stop()`` calls ``shutdown()``.
     """
 
-    cart = _instance_attribute(
-        "cart", "The cart instance the loops run on (its IO fields are read and written directly); "
-                "None before start().")
-    toasts = _instance_attribute(
-        "toasts", "The host's toasts: subscribe(fn) to get each one, recent() for the latest; delivered "
-                  "before advance() returns. There before start() too.")
-
     def __init__(self, cart_class: type, config: Mapping[str, Any] | None = None) -> None:
         """A host for ``cart_class`` (its declarations checked now) with ``config`` (a mapping or None)."""
         self._now_ns = 0
         toasts = Toasts(clock=lambda: self._now_ns / 1e9, synchronous=True)
         super().__init__(cart_class, config, toasts, lambda: self._now_ns)
-
-    @property
-    def runners(self) -> list[LoopRunner]:
-        """Each loop's runner, in declaration order (its ``name``, ``state`` and ``logic``, the loop object)."""
-        return HostCore.runners.fget(self)  # type: ignore[attr-defined]
 
     @property
     def now_ms(self) -> float:
