@@ -81,6 +81,10 @@ _KEY_UNIT_SUFFIXES = (("velocity", "rpm"), ("_rpm", "rpm"), ("_deg", "deg"), ("_
                       ("state_of_charge", "%"))
 
 
+#: Spellings of one unit, drawn on one panel under the first name.
+_SAME_UNIT = {"°": "deg", "degree": "deg", "degrees": "deg", "rad/s": "rad/s", "RPM": "rpm", "r/min": "rpm"}
+
+
 def device_key_unit(key: str) -> str:
     """The unit a device key's name says (``commanded_velocity``: rpm, ``position_deg``: deg), or ""."""
     for suffix, unit in _KEY_UNIT_SUFFIXES:
@@ -104,7 +108,7 @@ def panel_of(series: str, samples: list[tuple[float, Any]], units: Mapping[str, 
     key = series.rpartition(".")[2] if ":" in series else series
     unit = units.get(series) or (device_key_unit(key) if ":" in series else "")
     if unit:
-        return unit
+        return _SAME_UNIT.get(unit, unit)
     return f"devices: {key}" if ":" in series else "cart fields (no unit)"
 
 

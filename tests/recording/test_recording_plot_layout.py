@@ -24,6 +24,7 @@ class PlottedCart(CartDefinition):
     speed = lower_io(0.0, unit="m/s")
     low_battery = lower_io(False)
     stop_reason = lower_io("none")
+    heading = lower_io(0.0, unit="°")  # degrees spelt as a sign: on the same panel as a key's "deg"
 
     def init(self) -> None:
         self.ticked = threading.Event()
@@ -33,6 +34,7 @@ class PlottedCart(CartDefinition):
         def operation(self, iteration: int) -> None:
             cart = self.cart
             cart.speed = cart.speed_cmd
+            cart.heading = float(iteration)
             cart.low_battery = 20 <= iteration < 45
             cart.stop_reason = STOP_REASONS[min(iteration // 20, 2)]
             if iteration >= 70:
@@ -67,14 +69,15 @@ def axes_by_ylabel(figure: Any) -> dict[str, Any]:
 
 def test_each_unit_has_its_own_panel(recording: Any) -> None:
     figure = recording_figure(recording, ["speed_cmd", "speed", "can:left.commanded_velocity",
-                                          "servo:servo.position_deg", "loop:Control.lateness_ms"])
+                                          "servo:servo.position_deg", "heading", "loop:Control.lateness_ms"])
     axes = axes_by_ylabel(figure)
     assert {"m/s", "rpm", "deg"} <= set(axes), sorted(axes)
     lines = {label: sorted(line.get_label() for line in axis.get_lines() if not line.get_label().startswith("_"))
              for label, axis in axes.items()}
     assert lines["m/s"] == ["speed", "speed_cmd"]
     assert lines["rpm"] == ["can:left.commanded_velocity"]
-    assert lines["deg"] == ["servo:servo.position_deg"]
+    assert lines["deg"] == ["heading", "servo:servo.position_deg"]
+    assert "°" not in axes
 
 
 def band_values(axis: Any, series: str, what: str) -> set[str]:
