@@ -33,6 +33,15 @@ class CartDefinition:
     def shutdown(self) -> None:
         """Leave the hardware safe. Called once on stop, also after a failed ``init()``."""
 
+    def on_stale(self, field_name: str, last_value: Any) -> None:
+        """An upper IO field declared with ``stale_after_ms`` went stale: no write came for that
+        long, so the host has set it to its default (``last_value`` is the last value written).
+
+        Called once per going-stale, before the next tick of whichever loop comes first, on that
+        loop's thread (keep it short); the next write lifts the stale state. An exception here is
+        logged and toasted, and the loops run on. The default does nothing more than the toast.
+        """
+
     def diagnostics(self) -> Mapping[str, Mapping[str, Any]]:
         """Health of the cart's devices for dashboards and metrics: device name -> values.
 

@@ -49,6 +49,19 @@ class FieldInfo:
     maximum: float | None
     unit: str
     description: str
+    #: Upper IO only: past this many ms without a write from outside, the field reads its default
+    #: (see ``HostCore.write_field``); None: a value stands until the next write.
+    stale_after_ms: float | None = None
+
+
+def check_stale_after_ms(value: Any) -> float:
+    """``value`` as a ``stale_after_ms``: a positive finite number of ms; ValueError saying what
+    is wrong otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+        math.isfinite(value) and value > 0
+    ):
+        raise ValueError(f"expected a positive finite number of ms, got {short_repr(value)}")
+    return float(value)
 
 
 class IOField(Generic[ValueT]):
@@ -63,7 +76,16 @@ class IOField(Generic[ValueT]):
         maximum: float | None = None,
         unit: str = "",
         description: str = "",
+        stale_after_ms: float | None = None,
     ) -> None:
+        if stale_after_ms is not None:
+            if kind is not FieldKind.UPPER_IO:
+                raise ValueError(f"stale_after_ms applies to only upper_io fields (written from outside), "
+                                 f"not {kind.value}")
+            try:
+                stale_after_ms = check_stale_after_ms(stale_after_ms)
+            except ValueError as error:
+                raise ValueError(f"stale_after_ms: {error}") from None
         for limit_name, limit in (("minimum", minimum), ("maximum", maximum)):
             if limit is None:
                 continue
@@ -82,6 +104,7 @@ class IOField(Generic[ValueT]):
         self.maximum = maximum
         self.unit = unit
         self.description = description
+        self.stale_after_ms = stale_after_ms
         self.name = "<unnamed>"
 
     def __set_name__(self, owner: type, name: str) -> None:
@@ -106,8 +129,18 @@ class IOField(Generic[ValueT]):
     def info(self) -> FieldInfo:
         return FieldInfo(
             self.name, self.kind, self.default, self.minimum, self.maximum, self.unit,
-            self.description,
+            self.description, self.stale_after_ms,
         )
+
+    def with_stale_after_ms(self, stale_after_ms: float) -> IOField[ValueT]:
+        """A copy of this upper IO field that goes stale after ``stale_after_ms`` (a deployment's
+        setting); ValueError for a field that is not upper IO or a value that is no positive number."""
+        changed = IOField(
+            self.kind, self.default, minimum=self.minimum, maximum=self.maximum, unit=self.unit,
+            description=self.description, stale_after_ms=stale_after_ms,
+        )
+        changed.name = self.name
+        return changed
 
     def coerce(self, value: Any, *, parse_text: bool = True) -> ValueT:
         """Check a value written from outside the loops (dashboard, command line, bench script).
@@ -203,7 +236,27 @@ def _field_factory(kind: FieldKind):
     return make
 
 
-upper_io = _field_factory(FieldKind.UPPER_IO)
+def upper_io(
+    default: Any = 0.0,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    unit: str = "",
+    description: str = "",
+    stale_after_ms: float | None = None,
+) -> Any:
+    """Declare a cart field of kind upper_io (written from outside the loops) with its default value.
+
+    ``stale_after_ms``: a command that must keep coming (a remote's velocity at 10 Hz). Once
+    that many ms pass with no write through the host, the host sets the field to its default
+    and tells the cart (a warning toast, ``CartDefinition.on_stale``); the next write lifts it.
+    """
+    return IOField(
+        FieldKind.UPPER_IO, default, minimum=minimum, maximum=maximum, unit=unit,
+        description=description, stale_after_ms=stale_after_ms,
+    )
+
+
 lower_io = _field_factory(FieldKind.LOWER_IO)
 monitor = _field_factory(FieldKind.MONITOR)
 

@@ -14,6 +14,7 @@ left running on its daemon thread, logged with where it is stuck, and listed in
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import ctypes.util
 import logging
@@ -28,7 +29,7 @@ from ladder.cart import build_cart, discover_loops
 from ladder.errors import (
     CartInitError, FieldValueError, HostStateError, StoppedDuringInitError, is_expected_failure,
 )
-from ladder.fields import FieldKind, fields_of
+from ladder.fields import FieldKind, IOField, fields_of
 from ladder.offload import ProcessWorker
 from ladder.runner import LoopRunner, error_message, loop_phases_ns, thread_stack
 from ladder.stats import LoopState, LoopStats
@@ -81,6 +82,58 @@ class FieldWrite:
     time_ns: int  # the host's clock when the value was set (monotonic; the stepped host's fake clock)
 
 
+@dataclass(frozen=True)
+class FieldStale:
+    """An upper IO field gone stale: no write for ``stale_after_ms``, so the host set its default."""
+
+    name: str
+    last_value: Any  # the last value written, which the field no longer reads
+    default: Any  # what it reads now
+    stale_after_ms: float
+    last_write_ns: int  # the host's clock at the last write
+    time_ns: int  # the host's clock when it set the default (before a loop's tick)
+
+    @property
+    def text(self) -> str:
+        """The toast: ``speed_cmd stale: no write for 500 ms; reads its default 0.0``."""
+        return f"{self.name} stale: no write for {self.stale_after_ms:g} ms; reads its default {self.default!r}"
+
+
+@dataclass(frozen=True)
+class Freshness:
+    """Where an upper IO field with ``stale_after_ms`` stands: written when, stale or not."""
+
+    name: str
+    stale_after_ms: float
+    stale: bool
+    written: bool  # False before the first write: the field reads its default and is not stale
+    last_value: Any  # the last value written (None before the first write)
+    last_write_ns: int | None
+
+
+#: The host's clock never reaches this: no field is due to go stale.
+_NEVER_NS = 1 << 62
+
+
+class _FieldWatch:
+    """The mutable freshness of one field; changed under the host's write lock only."""
+
+    __slots__ = ("field", "stale_after_ns", "last_write_ns", "last_value", "stale")
+
+    def __init__(self, field: IOField[Any]) -> None:
+        assert field.stale_after_ms is not None
+        self.field = field
+        self.stale_after_ns = round(field.stale_after_ms * 1_000_000)
+        self.last_write_ns: int | None = None
+        self.last_value: Any = None
+        self.stale = False
+
+    def freshness(self) -> Freshness:
+        assert self.field.stale_after_ms is not None
+        return Freshness(self.field.name, self.field.stale_after_ms, self.stale, self.last_write_ns is not None,
+                         self.last_value, self.last_write_ns)
+
+
 class HostCore:
     """What both hosts share: the cart's lifecycle, writes from outside, toasts and statistics."""
 
@@ -127,6 +180,12 @@ class HostCore:
         }
         self._write_lock = threading.Lock()
         self._write_listeners: list[Callable[[FieldWrite], Any]] = []
+        self._watches = {
+            name: _FieldWatch(field) for name, field in self._upper_fields.items() if field.stale_after_ms is not None
+        }
+        # The earliest time a written field may go stale; read without the lock by check_stale().
+        self._next_stale_ns = _NEVER_NS
+        self._stale_listeners: list[Callable[[FieldStale], Any]] = []
 
     @property
     def runners(self) -> list[LoopRunner]:
@@ -201,7 +260,8 @@ class HostCore:
 
         The value is checked with the field's rules (:meth:`IOField.coerce`; ``parse_text`` reads
         a string as the field's type, for text sources) and set on the cart; every write listener
-        is told. Raises :class:`FieldValueError` for a field that is not upper IO or a value its
+        is told. For a field with ``stale_after_ms`` the write (of any value, the same or not)
+        starts its time anew and lifts a stale state (see :meth:`check_stale`). Raises :class:`FieldValueError` for a field that is not upper IO or a value its
         rules refuse, and :class:`HostStateError` before ``start()`` built the cart; either way
         nothing changes.
         """
@@ -217,6 +277,12 @@ class HostCore:
             previous = getattr(cart, name)
             setattr(cart, name, checked)
             write = FieldWrite(name, checked, previous, source, self._clock_ns())
+            watch = self._watches.get(name)
+            if watch is not None:
+                watch.last_write_ns = write.time_ns
+                watch.last_value = checked
+                watch.stale = False
+                self._next_stale_ns = min(self._next_stale_ns, write.time_ns + watch.stale_after_ns)
             listeners = list(self._write_listeners)
         for listener in listeners:
             try:
@@ -237,6 +303,81 @@ class HostCore:
                     self._write_listeners.remove(listener)
 
         return remove
+
+    def check_stale(self, now_ns: int) -> list[FieldStale]:
+        """Set to its default every written field with ``stale_after_ms`` whose last write is at
+        least that old at ``now_ns`` (the host's clock); each going stale is toasted (a warning),
+        told to the stale listeners and to the cart's ``on_stale``, once. Returns them.
+
+        Both hosts call it before each tick of any loop, so a loop reads no command older than
+        ``stale_after_ms`` (and a tick). A write and this check take one lock: a write that
+        comes first keeps its field fresh, one that comes after lifts the stale state.
+        """
+        if now_ns < self._next_stale_ns:
+            return []
+        gone: list[FieldStale] = []
+        with self._write_lock:
+            cart = self.cart
+            next_ns = _NEVER_NS
+            for watch in self._watches.values():
+                if watch.stale or watch.last_write_ns is None:
+                    continue
+                deadline = watch.last_write_ns + watch.stale_after_ns
+                if now_ns < deadline:
+                    next_ns = min(next_ns, deadline)
+                    continue
+                field = watch.field
+                assert field.stale_after_ms is not None
+                default = copy.copy(field.default)
+                setattr(cart, field.name, default)
+                watch.stale = True
+                gone.append(FieldStale(field.name, watch.last_value, default, field.stale_after_ms,
+                                       watch.last_write_ns, now_ns))
+            self._next_stale_ns = next_ns
+            listeners = list(self._stale_listeners)
+        for event in gone:
+            self._tell_stale(event, listeners)
+        return gone
+
+    def _tell_stale(self, event: FieldStale, listeners: list[Callable[[FieldStale], Any]]) -> None:
+        name = self.cart_class.__name__
+        logger.warning("cart %s: %s", name, event.text)
+        self.toasts.post(event.text, None, level="warning")
+        for listener in listeners:
+            try:
+                listener(event)
+            except Exception:  # noqa: BLE001 - a listener's failure is its own
+                logger.exception("cart %s: a stale listener failed on %s", name, event.name)
+        try:
+            self.cart.on_stale(event.name, event.last_value)
+        except Exception as error:  # noqa: BLE001 - the plugin's hook must not stop a loop
+            logger.error("cart %s: on_stale(%r) failed: %s", name, event.name, error_message(error), exc_info=error)
+            self.toasts.post(f"on_stale({event.name}) failed: {error_message(error)}", None, level="error")
+
+    def add_stale_listener(self, listener: Callable[[FieldStale], Any]) -> Callable[[], None]:
+        """Call ``listener(event)`` each time a field goes stale (on the thread of the loop whose
+        tick found it; keep it short); returns a function that removes it. The lift is the next
+        write, which the write listeners see."""
+        with self._write_lock:
+            self._stale_listeners.append(listener)
+
+        def remove() -> None:
+            with self._write_lock:
+                if listener in self._stale_listeners:
+                    self._stale_listeners.remove(listener)
+
+        return remove
+
+    @property
+    def stale_fields(self) -> list[str]:
+        """The fields stale now (no write for their ``stale_after_ms``), in declaration order."""
+        with self._write_lock:
+            return [name for name, watch in self._watches.items() if watch.stale]
+
+    def freshness(self) -> dict[str, Freshness]:
+        """Every upper IO field with ``stale_after_ms``: when it was written and whether it is stale."""
+        with self._write_lock:
+            return {name: watch.freshness() for name, watch in self._watches.items()}
 
     def stats(self) -> dict[str, LoopStats]:
         """Per-loop statistics keyed by the loop class's name; readable before, while and after."""
@@ -445,6 +586,7 @@ class CartHost(HostCore):
                     return
                 if runner.state is LoopState.RESTARTING:
                     runner.restart(event_ns)
+                self.check_stale(clock())
                 runner.run_tick(event_ns, clock())
         except BaseException as error:  # the runner catches operation(); this is the runtime's own
             logger.critical("loop %s thread died: %s", runner.name, error_message(error), exc_info=error)

@@ -72,6 +72,7 @@ class SteppedHost(HostCore):
             self._now_ns = max(self._now_ns, chosen_time)
             if chosen.state is LoopState.RESTARTING:
                 chosen.restart(chosen_time)
+            self.check_stale(self._now_ns)
             chosen.run_tick(chosen_time, self._now_ns)
             ran += 1
         self._now_ns = max(self._now_ns, target)
