@@ -6,9 +6,10 @@ checks a mapping against it with :func:`drivers.config.settings_from_mapping`, s
 table or key, a missing required key or a value of the wrong type is a
 :class:`~drivers.config.ConfigError` naming the file, the table path, the key and the value.
 
-Two top-level tables belong to the ``ladder`` command rather than to the cart and are taken out
-before the cart sees its config: ``[loops]`` (interval overrides, see :mod:`ladder.plugins`) and
-``[bench]`` (the simulated peers a bench run starts, see :mod:`bench`).
+Three top-level tables belong to the ``ladder`` command rather than to the cart and are taken out
+before the cart sees its config: ``[loops]`` (interval overrides, see :mod:`ladder.plugins`),
+``[fields]`` (upper IO fields' ``stale_after_ms``, the same) and ``[bench]`` (the simulated peers
+a bench run starts, see :mod:`bench`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from drivers.config import ConfigError, settings_from_mapping
 ConfigT = TypeVar("ConfigT")
 
 #: Tables of a config file that the ``ladder`` command consumes itself.
-COMMAND_TABLES = ("loops", "bench")
+COMMAND_TABLES = ("loops", "fields", "bench")
 
 
 def _dataclass_in(annotation: Any) -> type | None:
@@ -39,7 +40,7 @@ def _dataclass_in(annotation: Any) -> type | None:
 def read_cart_config(config_type: type[ConfigT], mapping: Mapping[str, Any] | None, source: str) -> ConfigT:
     """Build ``config_type`` from ``mapping``; ``source`` (a file name) starts every error.
 
-    The command's own tables (``[loops]``, ``[bench]``) are ignored here.
+    The command's own tables (``[loops]``, ``[fields]``, ``[bench]``) are ignored here.
     """
     mapping = dict(mapping or {})
     for table in COMMAND_TABLES:

@@ -21,6 +21,7 @@ from ladder.fields import fields_of
 from ladder.host import DEFAULT_SHUTDOWN_TIMEOUT_S, DEFAULT_STOP_GRACE_S, CartHost
 from ladder.plugins import (
     SIMULATOR_GROUP,
+    apply_field_overrides,
     apply_loop_overrides,
     config_search_path,
     load_cart_class,
@@ -400,7 +401,9 @@ def command_check(arguments: argparse.Namespace) -> int:
     base_class = load_cart_class(arguments.cart)
     raw = read_config(arguments.config)
     source = arguments.config or "config"
-    cart_class = apply_loop_overrides(base_class, (raw or {}).get("loops"), source)
+    cart_class = apply_field_overrides(
+        apply_loop_overrides(base_class, (raw or {}).get("loops"), source), (raw or {}).get("fields"), source
+    )
     print(f"cart {cart_class.__module__}.{cart_class.__qualname__}")
     for loop_class, parameters in discover_loops(cart_class):
         print(
@@ -413,7 +416,8 @@ def command_check(arguments: argparse.Namespace) -> int:
         limits = ""
         if field.minimum is not None or field.maximum is not None:
             limits = f" [{field.minimum}, {field.maximum}]"
-        print(f"  {field.kind.value} {field.name} = {field.default!r}{limits} {field.unit}".rstrip())
+        stale = f" (stale after {field.stale_after_ms:g} ms)" if field.stale_after_ms is not None else ""
+        print(f"  {field.kind.value} {field.name} = {field.default!r}{limits} {field.unit}".rstrip() + stale)
     if arguments.config is not None:
         paths = [arguments.config]
     else:

@@ -31,7 +31,7 @@ from typing import Any
 from ladder.cart import CartDefinition, discover_loops
 from ladder.configfile import key_text
 from ladder.errors import DeclarationError, LadderError
-from ladder.fields import short_repr
+from ladder.fields import FieldKind, check_stale_after_ms, fields_of, short_repr
 from ladder.parameters import PARAMETERS_ATTRIBUTE, LoopParameters, use_ladder_logic
 
 CART_GROUP = "ladder.carts"
@@ -223,3 +223,52 @@ def apply_loop_overrides(
     })
     assert all(PARAMETERS_ATTRIBUTE in vars(loop) for loop in replaced.values())
     return overridden
+
+
+#: Field settings a config's ``[fields.<field>]`` table may set.
+FIELD_SETTINGS = ("stale_after_ms",)
+
+
+def apply_field_overrides(
+    cart_class: type[CartDefinition], overrides: Mapping[str, Any] | None, source: str
+) -> type[CartDefinition]:
+    """``cart_class``, or a subclass whose upper IO fields take the ``[fields]`` table's settings.
+
+    ``overrides`` maps a field's name to settings (``stale_after_ms``). An unknown field or
+    setting, a field that is not upper IO, or a bad value is a :class:`PluginError` naming
+    ``source``, the field, the setting and the value.
+    """
+    if not overrides:
+        return cart_class
+    if not isinstance(overrides, Mapping):
+        raise PluginError(f"{source}: fields: expected a table of [fields.<field>] tables, got {short_repr(overrides)}")
+    declared = {field.name: field for field in fields_of(cart_class)}
+    upper = [name for name, field in declared.items() if field.kind is FieldKind.UPPER_IO]
+    replaced: dict[str, Any] = {}
+    for field_name, changes in overrides.items():
+        where = f"{source}: fields.{key_text(field_name)}"
+        field = declared.get(field_name)
+        if field is None:
+            raise PluginError(f"{where}: cart {cart_class.__name__} has no field {short_repr(field_name)} "
+                              f"(upper_io: {', '.join(upper) or 'none'})")
+        if not isinstance(changes, Mapping):
+            raise PluginError(f"{where}: expected a table of field settings, got {short_repr(changes)}")
+        unknown = sorted(set(changes) - set(FIELD_SETTINGS), key=str)
+        if unknown:
+            raise PluginError(f"{where}: {key_text(unknown[0])}: not a field setting a config may set "
+                              f"(settable: {', '.join(FIELD_SETTINGS)})")
+        if "stale_after_ms" not in changes:
+            continue
+        if field.kind is not FieldKind.UPPER_IO:
+            raise PluginError(f"{where}: stale_after_ms: {field_name} is {field.kind.value}; only upper_io "
+                              f"fields go stale (upper_io: {', '.join(upper) or 'none'})")
+        try:
+            stale_after_ms = check_stale_after_ms(changes["stale_after_ms"])
+        except ValueError as error:
+            raise PluginError(f"{where}: stale_after_ms: {error}") from None
+        replaced[field_name] = field.with_stale_after_ms(stale_after_ms)
+    if not replaced:
+        return cart_class
+    return type(cart_class.__name__, (cart_class,), {
+        "__qualname__": cart_class.__qualname__, "__module__": cart_class.__module__, **replaced,
+    })

@@ -33,6 +33,7 @@ from ladder.fields import FieldKind, fields_of
 from ladder.host import DEFAULT_SHUTDOWN_TIMEOUT_S, DEFAULT_STOP_GRACE_S, CartHost
 from ladder.plugins import (
     BENCH_GROUP,
+    apply_field_overrides,
     apply_loop_overrides,
     config_search_path,
     load_cart_class,
@@ -45,7 +46,7 @@ from ladder.toasts import Toast
 logger = logging.getLogger("ladder.session")
 
 #: Config tables the command consumes itself; the cart never sees them.
-COMMAND_TABLES = ("loops", "bench")
+COMMAND_TABLES = ("loops", "fields", "bench")
 #: Toasts a run keeps for its summary and live view.
 TOASTS_KEPT = 200
 #: How often a recording samples the bench's simulated devices.
@@ -102,7 +103,10 @@ class CartRun:
             raw = patch(raw)
         self.raw_config = raw
         self.bench_table = (raw or {}).get("bench") if bench else None
-        self.cart_class = apply_loop_overrides(base_class, (raw or {}).get("loops"), self.source)
+        self.cart_class = apply_field_overrides(
+            apply_loop_overrides(base_class, (raw or {}).get("loops"), self.source),
+            (raw or {}).get("fields"), self.source,
+        )
         self.config: dict[str, Any] | None = None
         if raw is not None:
             self.config = {key: value for key, value in raw.items() if key not in COMMAND_TABLES}

@@ -10,6 +10,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -17,6 +18,8 @@ import pytest
 from ladder import CartDefinition, LadderLogic, lower_io, monitor, upper_io, use_ladder_logic
 from ladder.fields import FieldKind, IOField
 from ladder.host import CartHost, FieldStale
+from ladder.plugins import PluginError
+from ladder.session import CartRun
 from ladder.stats import LoopState
 from ladder.testing import SteppedHost
 
@@ -320,3 +323,65 @@ def test_on_the_threaded_host_no_tick_reads_a_command_older_than_stale_after_ms(
     # have been checked just before it (a command up to one tick older); none after it.
     late = [value for began_ns, value in seen if began_ns >= deadline_ns]
     assert late and set(late[1:]) == {0.0}, late[:5]
+
+
+# --- a deployment's [fields] table ------------------------------------------------------------
+
+
+def run_with(tmp_path: Path, text: str) -> CartRun:
+    path = tmp_path / "cart.toml"
+    path.write_text(text)
+    return CartRun(RemoteCart, str(path), bench=False)
+
+
+def test_a_config_sets_or_changes_a_fields_stale_after_ms(tmp_path: Path) -> None:
+    run = run_with(tmp_path, "[fields.speed_cmd]\nstale_after_ms = 250\n[fields.enabled]\nstale_after_ms = 1000\n")
+    assert run.cart_class.speed_cmd.stale_after_ms == 250.0
+    assert run.cart_class.enabled.stale_after_ms == 1000.0
+    assert RemoteCart.speed_cmd.stale_after_ms == 500.0  # the cart's own declaration is unchanged
+    assert "fields" not in (run.config or {})  # the command's table: the cart never sees it
+    host, toasts = started(run.cart_class)
+    host.write_field("speed_cmd", 1.0, source="test")
+    host.write_field("enabled", True, source="test")
+    host.advance(240)
+    assert host.stale_fields == []
+    host.advance(10)
+    assert host.stale_fields == ["speed_cmd"]
+    host.advance(750)
+    assert host.stale_fields == ["speed_cmd", "enabled"] and host.cart.enabled is False
+    assert toasts[-1].text == "enabled stale: no write for 1000 ms; reads its default False"
+    host.stop()
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ("fields = 5", "cart.toml: fields: expected a table of [fields.<field>] tables, got 5"),
+        ("[fields.nope]\nstale_after_ms = 100",
+         "cart.toml: fields.nope: cart RemoteCart has no field 'nope' (upper_io: speed_cmd, enabled)"),
+        ("[fields.speed]\nstale_after_ms = 100",
+         "cart.toml: fields.speed: stale_after_ms: speed is lower_io; only upper_io fields go stale"),
+        ("[fields]\nspeed_cmd = 100",
+         "cart.toml: fields.speed_cmd: expected a table of field settings, got 100"),
+        ("[fields.speed_cmd]\nminimum = -1",
+         "cart.toml: fields.speed_cmd: minimum: not a field setting a config may set (settable: stale_after_ms)"),
+        ("[fields.speed_cmd]\nstale_after_ms = 0",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got 0"),
+        ("[fields.speed_cmd]\nstale_after_ms = -20.5",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got -20.5"),
+        ("[fields.speed_cmd]\nstale_after_ms = inf",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got inf"),
+        ("[fields.speed_cmd]\nstale_after_ms = nan",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got nan"),
+        ("[fields.speed_cmd]\nstale_after_ms = \"500\"",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got '500'"),
+        ("[fields.speed_cmd]\nstale_after_ms = true",
+         "cart.toml: fields.speed_cmd: stale_after_ms: expected a positive finite number of ms, got True"),
+    ],
+)
+def test_a_bad_fields_table_is_an_error_naming_the_file_the_field_and_the_key(
+    tmp_path: Path, table: str, message: str
+) -> None:
+    with pytest.raises(PluginError) as caught:
+        run_with(tmp_path, table + "\n")
+    assert str(caught.value).replace(str(tmp_path) + "/", "").startswith(message), str(caught.value)
