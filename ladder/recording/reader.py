@@ -34,6 +34,8 @@ from ladder.scenario.timeline import Timeline, TimelineEvent
 logger = logging.getLogger("ladder.recording")
 
 _LEVEL_NAMES = {number: name for name, number in LOG_LEVELS.items()}
+#: How many fields gone stale a recording's description lists one by one.
+STALE_EVENTS_SHOWN = 10
 
 
 @dataclass
@@ -100,6 +102,10 @@ class RecordingData:
                 f"overruns {stats['overruns']}, failed ticks {stats['failures']}, restarts {stats['restarts']}")
         lines.append(f"  {len(self.timeline.toasts)} toasts, {len(self.timeline.events)} events, "
                      f"{len(self.timeline.series)} series")
+        stale = [event for event in self.timeline.events if event.kind == "stale"]
+        lines += [f"  at {event.time:.3f} s: {event.text}" for event in stale[:STALE_EVENTS_SHOWN]]
+        if len(stale) > STALE_EVENTS_SHOWN:
+            lines.append(f"  ... and {len(stale) - STALE_EVENTS_SHOWN} more fields gone stale")
         lines += [f"  note: {problem}" for problem in self.problems]
         return "\n".join(lines)
 

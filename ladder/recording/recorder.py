@@ -18,7 +18,9 @@ Topics (JSON messages, JSON schemas; Foxglove plots any number in them):
 - ``/ladder/diagnostics``: ``cart.diagnostics()`` (device name -> values), once a second, and
   once more when the recording stops after the cart's ``shutdown()`` (how the devices were left).
 - ``/ladder/events``: the loops starting and stopping, bench script writes, scenario steps and
-  faults (``kind``, ``text``, ``step``, ``detail``).
+  faults, an upper IO field going stale (kind ``"stale"``, its ``detail`` the field, the last
+  value written, its default and ``stale_after_ms``; the next write lifts it) (``kind``,
+  ``text``, ``step``, ``detail``).
 - ``/ladder/devices``: the simulated devices' states on a bench (``SIM:DEVICE`` -> values).
 
 Log times are nanoseconds since the epoch: the host's monotonic clock plus one offset taken
@@ -214,7 +216,8 @@ def field_descriptions(cart_class: type) -> list[dict[str, Any]]:
     """Each IO field's name, kind, unit, type (of its default) and description."""
     return [
         {"name": item.name, "kind": item.kind.value, "unit": item.unit, "type": type(item.default).__name__,
-         "description": item.description}
+         "description": item.description,
+         **({"stale_after_ms": item.stale_after_ms} if item.stale_after_ms is not None else {})}
         for item in fields_of(cart_class)
     ]
 
@@ -334,6 +337,7 @@ class Recording:
         self._recorder_reports: dict[str, dict[str, Any]] = {}
         self.problems: list[str] = []
         self._unsubscribe: Callable[[], None] | None = None
+        self._unsubscribe_stale: Callable[[], None] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._offset_ns = 0
@@ -355,6 +359,13 @@ class Recording:
         ``at_monotonic`` (``time.monotonic()``; default now). Any thread."""
         at_ns = time.monotonic_ns() if at_monotonic is None else round(at_monotonic * 1e9)
         self._events.append((at_ns, {"kind": kind, "text": text, "step": step, "detail": dict(detail or {})}))
+
+    def _add_stale_event(self, event: Any) -> None:
+        """A field gone stale (``ladder.host.FieldStale``), told on the loop thread that found it."""
+        self.add_event("stale", event.text, detail={
+            "field": event.name, "last_value": plain_value(event.last_value), "default": plain_value(event.default),
+            "stale_after_ms": event.stale_after_ms,
+        })
 
     def add_devices(self, at_monotonic: float, devices: Mapping[str, Mapping[str, Any]]) -> None:
         """Simulated devices' states sampled at ``at_monotonic``, on ``/ladder/devices``. Any thread."""
@@ -392,6 +403,7 @@ class Recording:
         for runner in self._runners:
             runner.tick_sink = collections.deque(maxlen=TICK_BUFFER)
         self._unsubscribe = self.host.toasts.subscribe(self._toasts.append)
+        self._unsubscribe_stale = self.host.add_stale_listener(self._add_stale_event)
         self._thread = threading.Thread(target=self._run, name="ladder-recording", daemon=True)
         self._thread.start()
         logger.info("recording to %s (fields at %g Hz)", self.settings.path, self.sample_hz)
@@ -427,6 +439,8 @@ class Recording:
         self.host.toasts.flush(1.0)
         if self._unsubscribe is not None:
             self._unsubscribe()
+        if self._unsubscribe_stale is not None:
+            self._unsubscribe_stale()
         self._stop.set()
         if self._thread is not None:
             self._thread.join(10.0)
