@@ -155,12 +155,20 @@ function buildFields(hello) {
     row.append(element("td", { class: `kind kind-${field.kind}`, text: field.kind }));
     row.append(element("td", { text: field.name }));
     row.append(element("td", { class: "num" }, element("span", { class: "value" }),
-      element("span", { class: "unit", text: field.unit || "" })));
+      element("span", { class: "unit", text: field.unit || "" }),
+      // a stale field's last written value, greyed beside what the cart reads
+      element("span", { class: "last-written", title: "last written; the field reads its default since it went stale" })));
     let range = "";
     if (field.minimum !== null || field.maximum !== null) {
       range = `${field.minimum ?? "−∞"} … ${field.maximum ?? "∞"}`;
     }
-    row.append(element("td", { class: "kind", text: range }));
+    const rangeCell = element("td", { class: "kind", text: range });
+    if (field.stale_after_ms !== null && field.stale_after_ms !== undefined) {
+      rangeCell.append(element("span", { class: "stale-after",
+        text: `stale after ${formatNumber(field.stale_after_ms)} ms`,
+        title: "with no write for this long, the field reads its default until the next write" }));
+    }
+    row.append(rangeCell);
     const cell = element("td", { class: "set" });
     if (field.writable) cell.append(writeControl(field));
     row.append(cell);
@@ -357,6 +365,7 @@ function showSample(sample) {
     }
     showFieldValue(name, value);
   }
+  showFreshness(sample.freshness || {});
   page.lastTime = sample.time;
   drawPlots();
   showDevices(sample.devices, sample.diagnostics_error);
@@ -369,6 +378,16 @@ function showFieldValue(name, value) {
   $(".value", row).textContent = formatField(name, value);
   const box = $("input[type=checkbox]", row);
   if (box) box.checked = Boolean(value);
+}
+
+function showFreshness(freshness) {
+  for (const [name, state] of Object.entries(freshness)) {
+    const row = $(`tr[data-field="${CSS.escape(name)}"]`);
+    if (!row) continue;
+    row.dataset.stale = String(state.stale);
+    $(".last-written", row).textContent = state.stale && state.last_written !== null
+      ? `stale; last written ${formatField(name, state.last_written)}` : "";
+  }
 }
 
 function drawHistogram(canvas, counts) {

@@ -238,6 +238,7 @@ def describe_field(field: IOField[Any], plotted: bool = False) -> dict[str, Any]
         "description": field.description,
         "writable": field.kind is FieldKind.UPPER_IO,
         "plotted": plotted,
+        "stale_after_ms": field.stale_after_ms,
     }
 
 
@@ -332,6 +333,15 @@ def field_values(host: Any, fields: list[IOField[Any]]) -> dict[str, Any]:
     return {field.name: getattr(cart, field.name) for field in fields}
 
 
+def sample_freshness(host: Any) -> dict[str, dict[str, Any]]:
+    """Each field with ``stale_after_ms``: whether it is stale, and the last value written to it
+    (null before the first write), which a stale field no longer reads."""
+    return {
+        name: {"stale": state.stale, "last_written": plain_value(state.last_value) if state.written else None}
+        for name, state in host.freshness().items()
+    }
+
+
 def sample_host(
     host: Any, fields: list[IOField[Any]], diagnostics: DiagnosticsReader
 ) -> dict[str, Any]:
@@ -343,6 +353,7 @@ def sample_host(
         "running": bool(host.running),
         "loops": [sample_loop(loop) for loop in host.stats().values()],
         "fields": {name: plain_value(value) for name, value in field_values(host, fields).items()},
+        "freshness": sample_freshness(host),
         "devices": {device: describe_device(values) for device, values in devices.items()},
         "diagnostics_error": diagnostics.last_failure,
     }

@@ -145,6 +145,7 @@ def test_stream_sends_the_cart_then_live_samples_and_toasts(running) -> None:
     assert fields["v_cmd"] == {
         "name": "v_cmd", "kind": "upper_io", "type": "float", "unit": "m/s", "minimum": -1.5,
         "maximum": 1.5, "description": "commanded speed", "writable": True, "plotted": True,
+        "stale_after_ms": None,
     }
     assert not fields["v_est"]["writable"] and not fields["control_ticks"]["writable"]
     ticks = [sample["loops"][0]["ticks"] for sample in samples]
