@@ -13,8 +13,9 @@ A ``path/file.py:Class`` plugin is imported with its folder first on ``sys.path`
 
 Also: the configs shipped beside a cart's module, ``configs/<module>.<variant>.toml`` in the
 module's folder (``carts/configs/diff_drive.bench.toml``; for ``~/mycart/my_cart.py:MyCart``,
-``~/mycart/configs/my_cart.bench.toml``), and the ``[loops]`` table of a config, which overrides
-loop parameters where a deployment needs another interval than the cart declares.
+``~/mycart/configs/my_cart.bench.toml``), the ``[loops]`` table of a config, which overrides
+loop parameters where a deployment needs another interval than the cart declares, and its
+``[fields]`` table, which sets upper IO fields' ``stale_after_ms``.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import logging
 import math
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -385,3 +387,40 @@ def test_a_bad_fields_table_is_an_error_naming_the_file_the_field_and_the_key(
     with pytest.raises(PluginError) as caught:
         run_with(tmp_path, table + "\n")
     assert str(caught.value).replace(str(tmp_path) + "/", "").startswith(message), str(caught.value)
+
+
+CHECKED_PLUGIN = """
+from ladder import CartDefinition, LadderLogic, upper_io, use_ladder_logic
+
+class Cart(CartDefinition):
+    speed_cmd = upper_io(0.0, unit="m/s", stale_after_ms=500)
+    enabled = upper_io(False)
+
+    @use_ladder_logic(interval_ms=20)
+    class Control(LadderLogic["Cart"]):
+        def operation(self, iteration):
+            pass
+"""
+
+
+@pytest.mark.timeout(60)
+def test_ladder_check_lists_stale_after_ms_as_the_config_sets_it_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    (tmp_path / "checked_cart.py").write_text(CHECKED_PLUGIN)
+    good = tmp_path / "good.toml"
+    good.write_text("[fields.enabled]\nstale_after_ms = 250\n")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[fields.enabled]\nstale_after_ms = -1\n")
+    target = f"{tmp_path / 'checked_cart.py'}:Cart"
+
+    def check(config: Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "ladder", "check", target, "--config", str(config)],
+                              capture_output=True, text=True, timeout=50)
+
+    ran = check(good)
+    assert ran.returncode == 0, ran.stderr
+    assert "  upper_io speed_cmd = 0.0 m/s (stale after 500 ms)\n" in ran.stdout
+    assert "  upper_io enabled = False (stale after 250 ms)\n" in ran.stdout
+    ran = check(bad)
+    assert ran.returncode == 2
+    assert (f"ladder: {bad}: fields.enabled: stale_after_ms: expected a positive finite number of ms, got -1"
+            in ran.stderr), ran.stderr
