@@ -278,9 +278,9 @@ class HostCore:
         The value is checked with the field's rules (:meth:`IOField.coerce`; ``parse_text`` reads
         a string as the field's type, for text sources) and set on the cart; every write listener
         is told. For a field with ``stale_after_ms`` the write (of any value, the same or not)
-        starts its time anew and lifts a stale state (see :meth:`check_stale`). Raises :class:`FieldValueError` for a field that is not upper IO or a value its
-        rules refuse, and :class:`HostStateError` before ``start()`` built the cart; either way
-        nothing changes.
+        starts its time anew and lifts a stale state (see :meth:`check_stale`). Raises
+        :class:`FieldValueError` for a field that is not upper IO or a value its rules refuse, and
+        :class:`HostStateError` before ``start()`` built the cart; either way nothing changes.
         """
         field = self._upper_fields.get(name)
         if field is None:
