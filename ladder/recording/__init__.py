@@ -8,7 +8,7 @@ scenario run's picture. From Python: :class:`Recording` (``start()`` before the 
 """
 
 from ladder.recording.files import DEFAULT_KEEP, DEFAULT_MAX_BYTES, Rotation, existing_parts
-from ladder.recording.reader import RecordingData, read_recording
+from ladder.recording.reader import RecordedFault, RecordedWrite, RecordingData, read_recording
 from ladder.recording.recorder import (
     TOPIC_DEVICES,
     TOPIC_DIAGNOSTICS,
@@ -32,6 +32,8 @@ __all__ = [
     "TOPIC_FIELDS",
     "TOPIC_LOOPS",
     "TOPIC_TOASTS",
+    "RecordedFault",
+    "RecordedWrite",
     "RecorderRequest",
     "RecordingData",
     "Recording",

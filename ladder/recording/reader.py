@@ -1,6 +1,10 @@
 """Reading a recording back: its MCAP parts, in order, into a scenario :class:`Timeline` (fields,
 devices, toasts, events) with each loop's ticks, so ``ladder plot`` draws it as a scenario run.
 
+Every write of an upper IO field from outside the loops is a ``write`` event of the timeline;
+:attr:`RecordingData.writes` lists them (field, value, previous, source), and
+:attr:`RecordingData.faults` the bench faults a scenario injected and their ends.
+
 Times are seconds since the loops started (the ``ladder.origin`` metadata; the first message
 when the part holding it was removed by rotation). A part that ends early (the process died
 before closing it) is read up to where it ends, and said so; a file of another run found under
@@ -68,6 +72,37 @@ class LoopTicks:
         }
 
 
+@dataclass(frozen=True)
+class RecordedWrite:
+    """One write of an upper IO field from outside the loops: when (s since the loops started),
+    which field, the value set and the one before, and who wrote it (``dashboard``, ``script``,
+    ``scenario``, ``replay``, ...)."""
+
+    time: float
+    field: str
+    value: Any
+    previous: Any
+    source: str
+
+
+@dataclass(frozen=True)
+class RecordedFault:
+    """A bench fault as a scenario injected it (``kind`` "fault") or ended it ("fault_end"):
+    when, the device (``SIM:DEVICE``), the fault's kind, its arguments, and the kind that ends it."""
+
+    time: float
+    kind: str
+    device: str
+    fault: str
+    arguments: dict[str, Any]
+    ends: str | None = None
+    step: int = 0
+
+    @property
+    def simulator(self) -> str:
+        return self.device.partition(":")[0]
+
+
 @dataclass
 class RecordingData:
     """A recording read back (see the module docstring)."""
@@ -85,6 +120,29 @@ class RecordingData:
     duration_s: float
 
     @property
+    def writes(self) -> list[RecordedWrite]:
+        """Every recorded write, in time order (see :class:`RecordedWrite`)."""
+        writes = []
+        for event in self.timeline.events:
+            detail = event.detail
+            if event.kind == "write" and isinstance(detail.get("field"), str):
+                writes.append(RecordedWrite(event.time, detail["field"], detail.get("value"), detail.get("previous"),
+                                            str(detail.get("source", ""))))
+        return sorted(writes, key=lambda write: write.time)
+
+    @property
+    def faults(self) -> list[RecordedFault]:
+        """The bench faults injected and ended, in time order (see :class:`RecordedFault`)."""
+        faults = []
+        for event in self.timeline.events:
+            detail = event.detail
+            if event.kind in ("fault", "fault_end") and isinstance(detail.get("device"), str) \
+                    and isinstance(detail.get("fault"), str):
+                faults.append(RecordedFault(event.time, event.kind, detail["device"], detail["fault"],
+                                            dict(detail.get("arguments") or {}), detail.get("ends"), event.step))
+        return sorted(faults, key=lambda fault: fault.time)
+
+    @property
     def units(self) -> dict[str, str]:
         return {item["name"]: item.get("unit", "") for item in self.fields}
 
@@ -98,8 +156,8 @@ class RecordingData:
                 f"  loop {name}: {stats['ticks']} ticks, lateness p50 {stats['lateness_p50_ms']:.3f} ms, "
                 f"p99 {stats['lateness_p99_ms']:.3f} ms, max {stats['lateness_max_ms']:.3f} ms; "
                 f"overruns {stats['overruns']}, failed ticks {stats['failures']}, restarts {stats['restarts']}")
-        lines.append(f"  {len(self.timeline.toasts)} toasts, {len(self.timeline.events)} events, "
-                     f"{len(self.timeline.series)} series")
+        lines.append(f"  {len(self.timeline.toasts)} toasts, {len(self.timeline.events)} events "
+                     f"({len(self.writes)} writes, {len(self.faults)} faults), {len(self.timeline.series)} series")
         lines += [f"  note: {problem}" for problem in self.problems]
         return "\n".join(lines)
 

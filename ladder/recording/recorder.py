@@ -4,8 +4,8 @@ other recorders (a CAN log) write beside it, all off the loop threads.
 The loops hand each tick to a bounded deque (``LoopRunner.tick_sink``: one append per tick, no
 I/O, no lock); one recorder thread drains them, samples the cart's fields at ``sample_hz``,
 ``cart.diagnostics()`` once a second, takes the toasts (subscribed), the events (bench script
-steps, scenario steps and faults) and the simulated devices' samples, and writes them to the MCAP
-stream. Its wake-ups sit half a period between the fastest loop's ticks, so it runs while that
+steps, scenario steps and faults, every write of an upper IO field from outside the loops) and the simulated
+devices' samples, and writes them to the MCAP stream. Its wake-ups sit half a period between the fastest loop's ticks, so it runs while that
 loop sleeps.
 
 Topics (JSON messages, JSON schemas; Foxglove plots any number in them):
@@ -18,7 +18,12 @@ Topics (JSON messages, JSON schemas; Foxglove plots any number in them):
 - ``/ladder/diagnostics``: ``cart.diagnostics()`` (device name -> values), once a second, and
   once more when the recording stops after the cart's ``shutdown()`` (how the devices were left).
 - ``/ladder/events``: the loops starting and stopping, bench script writes, scenario steps and
-  faults (``kind``, ``text``, ``step``, ``detail``).
+  faults (``kind``, ``text``, ``step``, ``detail``). Every write through ``host.write_field``
+  (dashboard, bench script, scenario, replay, a program's own) is one event of kind ``write``
+  with ``detail`` {``field``, ``value``, ``previous``, ``source``}, at the time the host set it;
+  a script's or scenario's ``set`` event beside it is that step's summary, not another write. A
+  fault is ``fault`` with {``device`` (``SIM:DEVICE``), ``fault``, ``ends``, ``arguments``} and
+  its end ``fault_end`` with {``device``, ``fault``}: what it takes to inject them again.
 - ``/ladder/devices``: the simulated devices' states on a bench (``SIM:DEVICE`` -> values).
 
 Log times are nanoseconds since the epoch: the host's monotonic clock plus one offset taken
@@ -109,10 +114,11 @@ DIAGNOSTICS_SCHEMA = {
 }
 EVENT_SCHEMA = {
     "title": "ladder.Event",
-    "description": "the loops starting and stopping, a bench script's write, a scenario's step or fault",
+    "description": "the loops starting and stopping, a write of an upper IO field (detail: field, value, "
+                   "previous, source), a bench script's or scenario's step, a fault",
     "type": "object",
     "properties": {
-        "kind": {"type": "string", "description": "start, stop, set, fault, fault_end, error"},
+        "kind": {"type": "string", "description": "start, stop, write, set, fault, fault_end, error"},
         "text": {"type": "string"},
         "step": {"type": ["integer", "null"]},
         "detail": {"type": "object"},
@@ -328,6 +334,8 @@ class Recording:
         self._toasts: collections.deque[Any] = collections.deque(maxlen=OTHER_BUFFER)
         self._events: collections.deque[tuple[int, dict[str, Any]]] = collections.deque(maxlen=OTHER_BUFFER)
         self._devices: collections.deque[tuple[int, Mapping[str, Any]]] = collections.deque(maxlen=OTHER_BUFFER)
+        self._writes: collections.deque[Any] = collections.deque(maxlen=OTHER_BUFFER)
+        self._remove_write_listener: Callable[[], None] | None = None
         self._last_serial: dict[str, int | None] = {runner.name: None for runner in self._runners}
         self.dropped_ticks: dict[str, int] = {runner.name: 0 for runner in self._runners}
         self._recorders: dict[str, Any] = {}
@@ -392,6 +400,8 @@ class Recording:
         for runner in self._runners:
             runner.tick_sink = collections.deque(maxlen=TICK_BUFFER)
         self._unsubscribe = self.host.toasts.subscribe(self._toasts.append)
+        # On the writer's thread (a loop's, the dashboard's): one append, the rest on ours.
+        self._remove_write_listener = self.host.add_write_listener(self._writes.append)
         self._thread = threading.Thread(target=self._run, name="ladder-recording", daemon=True)
         self._thread.start()
         logger.info("recording to %s (fields at %g Hz)", self.settings.path, self.sample_hz)
@@ -427,6 +437,8 @@ class Recording:
         self.host.toasts.flush(1.0)
         if self._unsubscribe is not None:
             self._unsubscribe()
+        if self._remove_write_listener is not None:
+            self._remove_write_listener()
         self._stop.set()
         if self._thread is not None:
             self._thread.join(10.0)
@@ -528,6 +540,7 @@ class Recording:
         elif final and self._loops_seen and cart is not None:
             self._sample_diagnostics(cart)  # after shutdown(): how the devices were left
         self._drain_toasts()
+        self._drain_writes()
         self._drain_events()
         self._drain_devices()
         self.stream.maintain()
@@ -589,6 +602,18 @@ class Recording:
                 "loop": toast.loop,
                 "count": toast.count,
             })
+
+    def _drain_writes(self) -> None:
+        while True:
+            try:
+                write = self._writes.popleft()
+            except IndexError:
+                return
+            value, previous = plain_value(write.value), plain_value(write.previous)
+            self._events.append((write.time_ns, {
+                "kind": "write", "text": f"{write.name} = {value!r} ({write.source})", "step": None,
+                "detail": {"field": write.name, "value": value, "previous": previous, "source": write.source},
+            }))
 
     def _drain_events(self) -> None:
         while True:

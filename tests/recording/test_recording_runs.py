@@ -47,8 +47,11 @@ def test_a_recorded_scenario_reads_back_as_the_timeline_the_scenario_judged(tmp_
     data = read_recording(tmp_path / "lost.mcap")
     judged = result.timeline
     # Faults and their ends, writes: the same events at the same times (one clock, one origin).
-    assert [(e.kind, e.step, e.text) for e in data.timeline.events if e.kind not in ("start", "stop")] == \
+    assert [(e.kind, e.step, e.text) for e in data.timeline.events if e.kind not in ("start", "stop", "write")] == \
            [(e.kind, e.step, e.text) for e in judged.events]
+    # The step's write, once, as the scenario made it.
+    assert [(w.field, w.value, w.previous, w.source) for w in data.writes] == [
+        ("linear_velocity_cmd", 0.5, 0.0, "scenario")]
     assert len(data.timeline.fault_spans()) == len(judged.fault_spans()) == 1
     for recorded, seen in zip(data.timeline.fault_spans(), judged.fault_spans()):
         assert (recorded.device, recorded.kind) == (seen.device, seen.kind)
@@ -99,8 +102,9 @@ def test_ladder_bench_scenario_records_each_scenario(tmp_path: Path):
     recording = tmp_path / "recordings" / "lost.mcap"
     assert f"recording {recording}" in run.stdout
     events = [event for _, event in mcap_messages(recording)["/ladder/events"]]
-    assert [event["kind"] for event in events] == ["start", "set", "fault", "fault_end", "stop"]
-    assert events[2]["detail"] == {"device": "can:left", "fault": "heartbeat_stop", "ends": "heartbeat_resume",
+    assert [event["kind"] for event in events] == ["start", "write", "set", "fault", "fault_end", "stop"]
+    assert events[1]["detail"] == {"field": "linear_velocity_cmd", "value": 0.5, "previous": 0.0, "source": "scenario"}
+    assert events[3]["detail"] == {"device": "can:left", "fault": "heartbeat_stop", "ends": "heartbeat_resume",
                                    "arguments": {}}
 
 
