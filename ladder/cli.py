@@ -1,4 +1,4 @@
-"""The ``ladder`` command: run, bench and check cart plugins."""
+"""The ``ladder`` command: run, bench, check and replay cart plugins."""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ from ladder.plugins import (
 )
 from ladder.recording.options import add_record_options, recording_settings
 from ladder.recording.plot import add_plot_command
+from ladder.replay.command import add_replay_command
 from ladder.session import (
     EXIT_FAILURE,
     EXIT_OK,
@@ -539,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(handler=command_sim)
 
     add_plot_command(commands)
+    add_replay_command(commands)
     return parser
 
 
