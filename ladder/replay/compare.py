@@ -13,10 +13,11 @@ to ``v`` at some time within ``t ± time_s``:
 - integers, text and booleans (a control word, a stop reason) are discrete: some value of the
   other run in the window equals ``v`` (integers within the same tolerance);
 - unknown (None) agrees with unknown only;
-- a discrete value one run sampled once only, between two other values, where the other run
-  goes from the one before straight to the one after within the window, is a transition caught
-  mid-way by one run's sampling and not the other's (a drive's control word passing 6, 7, 15
-  within 0.1 s, sampled 6, 15 by the other run): it agrees.
+- discrete values one run sampled on its way from a value A to a value B, where the other run
+  goes from A straight to B within the window, and which lasted less than the other run's gap
+  between those two samples, are a transition the other run's sampling could not see (a drive's
+  control word passing 0, 6, 7, 15 within 40 ms, sampled 0, 15 by a run sampling at 10 Hz): they
+  agree.
 
 Both directions are checked (a run's sample against the other run), so a spike only one run had
 is found too. A series' first divergence is the earliest sample that agrees nowhere in its
@@ -286,15 +287,27 @@ def _agrees(value: Any, candidates: list[Any], tolerance: Tolerance, continuous:
     return any(type(candidate) is type(value) and candidate == value for candidate in candidates)
 
 
-def _passed_through(samples: Sequence[tuple[float, Any]], index: int, window: list[Any]) -> bool:
-    """Whether the sample at ``index`` is a value its run sampled once on its way from one value to
-    another, and the other run went from that one straight to the other within ``window``."""
-    if not 0 < index < len(samples) - 1:
-        return False
-    before, value, after = samples[index - 1][1], samples[index][1], samples[index + 1][1]
-    if value in (before, after) or before == after:
-        return False
-    return any(first == before and second == after for first, second in zip(window, window[1:]))
+def _passed_through(samples: Sequence[tuple[float, Any]], index: int, theirs: _Series, time_s: float) -> bool:
+    """Whether the sample at ``index`` is on its run's way from A to B, which the other run went
+    straight from A to B within ``time_s`` of it, too fast for the other run to have seen it."""
+    t, value = samples[index]
+    first = bisect.bisect_left(theirs.times, t - time_s)
+    last = bisect.bisect_right(theirs.times, t + time_s)
+    window = theirs.samples[max(0, first - 1):last]
+    for (t_a, a), (t_b, b) in zip(window, window[1:]):
+        if a == b or value in (a, b):
+            continue
+        before = index
+        while before > 0 and samples[before - 1][1] not in (a, b) and samples[before - 1][0] >= t - time_s:
+            before -= 1
+        after = index
+        while after < len(samples) - 1 and samples[after + 1][1] not in (a, b) and samples[after + 1][0] <= t + time_s:
+            after += 1
+        came_from_a = before > 0 and samples[before - 1][1] == a
+        went_to_b = after < len(samples) - 1 and samples[after + 1][1] == b
+        if came_from_a and went_to_b and samples[after][0] - samples[before][0] < t_b - t_a:
+            return True
+    return False
 
 
 def _divergences(ours: _Series, theirs: _Series, tolerance: Tolerance, continuous: bool, start_s: float,
@@ -309,7 +322,7 @@ def _divergences(ours: _Series, theirs: _Series, tolerance: Tolerance, continuou
         window = theirs.window(t - tolerance.time_s, t + tolerance.time_s)
         if _agrees(value, window, tolerance, continuous):
             continue
-        if not continuous and _passed_through(samples, index, window):
+        if not continuous and _passed_through(samples, index, theirs, tolerance.time_s):
             continue
         other = theirs.held(t)
         size = abs(float(value) - float(other)) if _is_number(value) and _is_number(other) else None

@@ -27,7 +27,7 @@ from typing import Any
 from ladder.errors import CartInitError, FieldValueError, LadderError
 from ladder.fields import FieldKind, fields_of
 from ladder.host import CartHost
-from ladder.plugins import config_search_path, packaged_configs
+from ladder.plugins import config_search_path, load_cart_class, packaged_configs
 from ladder.recording import Recording, RecordingSettings, read_recording
 from ladder.recording.reader import RecordedFault, RecordedWrite, RecordingData
 from ladder.session import (
@@ -107,8 +107,6 @@ def _bench_config_path(data: RecordingData, target: str, notes: list[str]) -> st
     recorded = data.run.get("config")
     if recorded and Path(recorded).is_file() and (read_config(recorded) or {}).get("bench") is not None:
         return recorded
-    from ladder.plugins import load_cart_class
-
     cart_class = load_cart_class(target)
     packaged = packaged_configs(cart_class).get("bench")
     if packaged is None:
@@ -129,6 +127,8 @@ def plan_replay(path: str | Path, *, cart: str | None = None, config: str | None
                           "its fields)")
     target = cart or data.run.get("target") or data.run.get("cart_class", "")
     notes = [f"note: {problem}" for problem in data.problems]
+    writes = _recorded_writes(data)
+    _check_cart(data, load_cart_class(target), writes)  # before its config: another cart's is said so
     scenario = None if config is not None else _scenario_of(data, cart)
     if scenario is not None:
         run = scenario.run
@@ -138,8 +138,6 @@ def plan_replay(path: str | Path, *, cart: str | None = None, config: str | None
         raise LadderError(f"{run.source}: has no [bench] table: a replay runs on the simulated peers a bench "
                           "config names")
     settings = check_bench(run, run.source)
-    writes = _recorded_writes(data)
-    _check_cart(data, run, writes)
     faults = data.faults
     vocabulary = bench_module(run, run.source).BenchVocabulary(settings.simulators, run.config or {})
     for fault in faults:
@@ -154,10 +152,9 @@ def plan_replay(path: str | Path, *, cart: str | None = None, config: str | None
     return ReplayPlan(data, run, writes, faults, recorded_stop_s(data), scenario, notes)
 
 
-def _check_cart(data: RecordingData, run: CartRun, writes: list[RecordedWrite]) -> None:
+def _check_cart(data: RecordingData, cart_class: type, writes: list[RecordedWrite]) -> None:
     """The cart must be the recorded one's kin: the same upper IO fields for the recorded writes,
     each value taken by the field's rules."""
-    cart_class = run.cart_class
     fields = {item.name: item for item in fields_of(cart_class)}
     upper = {name: item for name, item in fields.items() if item.kind is FieldKind.UPPER_IO}
     recorded = {item["name"]: item.get("kind") for item in data.fields}

@@ -87,6 +87,14 @@ def test_discrete_values_must_be_equal_and_a_transition_sampled_mid_way_agrees()
     assert comparison.first is not None and comparison.first.time == pytest.approx(0.1)
     assert (comparison.first.recorded, comparison.first.replayed, comparison.first.size) == (7, 6, 1)
     assert comparison.last_time == pytest.approx(0.4) and comparison.largest.size == 1
+    # Several states passed through within 40 ms, sampled by one run at 50 Hz, the other at 10 Hz.
+    fast = [(0.0, 0), (0.02, 0), (0.04, 6), (0.06, 7), (0.08, 15), (0.1, 15), (0.3, 15)]
+    slow = [(0.0, 0), (0.1, 15), (0.2, 15), (0.3, 15)]
+    assert compare_series("controlword", fast, slow, Tolerance(0, 0, 0.5), 0.3).passed
+    # A state that lasted longer than the other run's gap between samples would have been seen: stuck.
+    stuck = [(0.0, 0), (0.02, 0), (0.04, 6), (0.06, 7), (0.2, 7), (0.22, 15), (0.3, 15)]
+    comparison = compare_series("controlword", stuck, slow, Tolerance(0, 0, 0.5), 0.3)
+    assert comparison.first is not None and comparison.first.time == pytest.approx(0.04)
 
 
 def test_text_booleans_and_unknown_are_compared_as_they_are():
@@ -172,3 +180,21 @@ def test_compare_names_replace_or_adjust_the_defaults():
     assert resolve_series(["+stop_reason", "-toasts"], known, defaults) == ["linear_velocity", "stop_reason"]
     with pytest.raises(LadderError, match=r"--compare 'stop_reasn': no such series in the recording"):
         resolve_series(["stop_reasn"], known, defaults)
+
+
+def test_a_spike_only_the_replay_has_is_found_with_both_values():
+    recorded = [(t / 50, 0.5) for t in range(100)]
+    replayed = [(t / 50, 0.9 if 60 <= t < 63 else 0.5) for t in range(100)]
+    comparison = compare_series("v", recorded, replayed, Tolerance(0.02, 0.0, 0.2), end_s=2.0)
+    assert comparison.first is not None and comparison.first.time == pytest.approx(1.2)
+    assert (comparison.first.recorded, comparison.first.replayed) == (0.5, 0.9)
+    assert comparison.count == 3 and comparison.last_time == pytest.approx(1.24)
+
+
+def test_floats_are_continuous_between_samples():
+    sparse = [(0.0, 0.0), (0.1, 1.0), (0.2, 1.0)]
+    dense = [(0.0, 0.0), (0.05, 0.5), (0.1, 1.0), (0.2, 1.0)]  # half way up a ramp sampled at 10 Hz
+    assert compare_series("v", sparse, dense, Tolerance(0.01, 0.0, 0.06), 0.2).passed
+    beside = [(0.0, 0.0), (0.05, 1.5), (0.1, 1.0), (0.2, 1.0)]  # above both of the other run's values
+    overshoot = compare_series("v", sparse, beside, Tolerance(0.01, 0.0, 0.06), 0.2)
+    assert overshoot.first is not None and overshoot.first.time == pytest.approx(0.05)
