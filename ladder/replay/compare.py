@@ -17,7 +17,8 @@ to ``v`` at some time within ``t ± time_s``:
   goes from A straight to B within the window, and which lasted less than the other run's gap
   between those two samples, are a transition the other run's sampling could not see (a drive's
   control word passing 0, 6, 7, 15 within 40 ms, sampled 0, 15 by a run sampling at 10 Hz): they
-  agree.
+  agree; so does a value one run saw go from A and back to A between two of the other run's
+  samples of A, for less than their gap (a glitch shorter than the sampling is no evidence).
 
 Both directions are checked (a run's sample against the other run), so a spike only one run had
 is found too. A series' first divergence is the earliest sample that agrees nowhere in its
@@ -295,7 +296,7 @@ def _passed_through(samples: Sequence[tuple[float, Any]], index: int, theirs: _S
     last = bisect.bisect_right(theirs.times, t + time_s)
     window = theirs.samples[max(0, first - 1):last]
     for (t_a, a), (t_b, b) in zip(window, window[1:]):
-        if a == b or value in (a, b):
+        if value in (a, b):
             continue
         before = index
         while before > 0 and samples[before - 1][1] not in (a, b) and samples[before - 1][0] >= t - time_s:
@@ -305,7 +306,8 @@ def _passed_through(samples: Sequence[tuple[float, Any]], index: int, theirs: _S
             after += 1
         came_from_a = before > 0 and samples[before - 1][1] == a
         went_to_b = after < len(samples) - 1 and samples[after + 1][1] == b
-        if came_from_a and went_to_b and samples[after][0] - samples[before][0] < t_b - t_a:
+        spans = a != b or (t_a <= samples[before][0] and samples[after][0] <= t_b)
+        if came_from_a and went_to_b and spans and samples[after][0] - samples[before][0] < t_b - t_a:
             return True
     return False
 

@@ -60,6 +60,15 @@ class ReplayPlan:
     notes: list[str] = field(default_factory=list)
 
     @property
+    def device_interval_s(self) -> float:
+        """How often the recorded run sampled its devices (a scenario every 20 ms, ``ladder
+        bench`` every 0.1 s): the replay samples as often, so that both see the same transitions."""
+        gaps = sorted(b[0] - a[0] for name, samples in self.recording.timeline.series.items()
+                      if ":" in name and not name.startswith("loop:") for a, b in zip(samples, samples[1:]))
+        gap = gaps[len(gaps) // 2] if gaps else RECORDED_DEVICES_INTERVAL_S
+        return min(RECORDED_DEVICES_INTERVAL_S, max(0.005, gap))
+
+    @property
     def bench_recording(self) -> bool:
         """Whether the recording was made on a bench (it holds simulated devices' samples)."""
         return any(":" in name and not name.startswith("loop:") for name in self.recording.timeline.series)
@@ -205,8 +214,9 @@ def run_replay(plan: ReplayPlan, record: RecordingSettings, stop: threading.Even
     try:
         host = CartHost(run.cart_class, bench_config(run, peers))
         toast_simulator_death(peers, host)
-        peers.start_sampling(RECORDED_DEVICES_INTERVAL_S)
-        recording = Recording(host, record, device_source=peers.take_samples, run_info={
+        interval_s = plan.device_interval_s
+        peers.start_sampling(interval_s)
+        recording = Recording(host, record, run_info={
             "command": "replay", "replay_of": str(plan.recording.path), "target": run.target,
             "config": run.config_path, "scenario": plan.scenario.name if plan.scenario is not None else None,
             "source": plan.scenario.source if plan.scenario is not None else None,
@@ -217,6 +227,9 @@ def run_replay(plan: ReplayPlan, record: RecordingSettings, stop: threading.Even
             outcome.error = str(error)
             return outcome
         origin = min(runner.origin_ns for runner in host.runners) / 1e9
+        sampler = threading.Thread(target=_sample_devices, args=(peers, recording, interval_s, actions_stop),
+                                   name="replay-devices", daemon=True)
+        sampler.start()
         actions = threading.Thread(target=_act, args=(plan, host, peers, recording, origin, actions_stop, outcome),
                                    name="replay-actions", daemon=True)
         actions.start()
@@ -227,6 +240,7 @@ def run_replay(plan: ReplayPlan, record: RecordingSettings, stop: threading.Even
         actions_stop.set()
         if actions is not None:
             actions.join(5.0)
+            sampler.join(5.0)
         if host is not None:
             host.stop()
             if host.stop_faults and outcome.error is None:
@@ -237,6 +251,20 @@ def run_replay(plan: ReplayPlan, record: RecordingSettings, stop: threading.Even
             outcome.error = f"the bench did not run what it was asked: {peers.failure}"
         peers.stop()
     return outcome
+
+
+def _sample_devices(peers: Any, recording: Recording, interval_s: float, stop: threading.Event) -> None:
+    """The simulated devices' states into the recording every ``interval_s`` (as a scenario samples)."""
+    next_at = time.monotonic()
+    while True:
+        try:
+            for at, devices in peers.take_samples():
+                recording.add_devices(at, devices)
+        except Exception as error:  # noqa: BLE001 - the simulators going at the stop: no sample
+            logger.debug("replay: device samples: %s", error)
+        next_at = max(next_at + interval_s, time.monotonic() - interval_s)
+        if stop.wait(max(0.0, next_at - time.monotonic())):
+            return
 
 
 def _act(plan: ReplayPlan, host: CartHost, peers: Any, recording: Recording, origin: float,

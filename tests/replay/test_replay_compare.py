@@ -198,3 +198,12 @@ def test_floats_are_continuous_between_samples():
     beside = [(0.0, 0.0), (0.05, 1.5), (0.1, 1.0), (0.2, 1.0)]  # above both of the other run's values
     overshoot = compare_series("v", sparse, beside, Tolerance(0.01, 0.0, 0.06), 0.2)
     assert overshoot.first is not None and overshoot.first.time == pytest.approx(0.05)
+
+
+def test_a_glitch_shorter_than_the_sampling_is_no_evidence_but_a_longer_one_is():
+    recorded = [(0.0, 1), (0.02, 1), (0.04, 0), (0.06, 1), (0.08, 1)]  # 0 for less than 40 ms
+    replayed = [(0.01, 1), (0.03, 1), (0.05, 1), (0.07, 1), (0.09, 1)]
+    assert compare_series("controlword", recorded, replayed, Tolerance(0, 0, 0.5), 0.1).passed
+    longer = [(0.0, 1), (0.02, 0), (0.04, 0), (0.06, 0), (0.08, 1)]  # 0 for 40 ms and more: the replay would see it
+    comparison = compare_series("controlword", longer, replayed, Tolerance(0, 0, 0.5), 0.1)
+    assert comparison.first is not None and comparison.first.time == pytest.approx(0.02)
