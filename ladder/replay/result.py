@@ -86,7 +86,7 @@ class ReplayResult:
         mode = "bench" if plan.bench_recording else "field"
         lines = [f"replay of {data.path} ({mode} recording of cart {data.run.get('cart', '?')}, "
                  f"{plan.duration_s:.1f} s): cart {plan.run.cart_class.__name__} ({plan.run.target}) on "
-                 f"{plan.run.config_path}" + (f" with scenario {plan.scenario.name!r}'s [config]"
+                 f"{plan.run.config_path}" + (f" with the [config] of scenario {plan.scenario.name!r}"
                                                if plan.scenario is not None and plan.scenario.config_patch else ""),
                  f"  replayed {len(plan.writes)} writes and {len(plan.faults)} faults; "
                  + (f"new run recorded to {self.run.recording_path}" if self.run.kept
