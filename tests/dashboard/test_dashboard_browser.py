@@ -76,9 +76,21 @@ class Bench:
 
 @pytest.fixture
 def bench() -> Iterator[Bench]:
+    yield from run_bench()
+
+
+@pytest.fixture
+def stale_bench(tmp_path: Path) -> Iterator[Bench]:
+    """The bench with ``v_cmd`` going stale 700 ms after its last write (a ``[fields]`` table)."""
+    config = tmp_path / "stale.toml"
+    config.write_text("[fields.v_cmd]\nstale_after_ms = 700\n", encoding="utf-8")
+    yield from run_bench("--config", str(config))
+
+
+def run_bench(*extra_args: str) -> Iterator[Bench]:
     process = subprocess.Popen(
         [sys.executable, "-m", "ladder", "bench", f"{HERE / 'dashboard_cart.py'}:DashboardCart",
-         "--dashboard", "127.0.0.1:0", "--duration", "150"],
+         "--dashboard", "127.0.0.1:0", "--duration", "150", *extra_args],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
     )
     running = Bench(process)
@@ -411,3 +423,36 @@ FIRST_PAINT = """() => ({
     overflowing: [...document.querySelectorAll('section')]
         .filter((section) => section.scrollWidth > section.clientWidth + 1).map((section) => section.id),
 })"""
+
+
+@pytest.mark.timeout(150)
+def test_a_stale_command_shows_its_last_value_greyed_beside_what_the_cart_reads(stale_bench: Bench) -> None:
+    with sync_playwright() as playwright:
+        browser = launch(playwright)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.set_default_timeout(20_000)
+            page.goto(stale_bench.url)
+            row = page.locator('tr[data-field="v_cmd"]')
+            expect(row).to_contain_text("stale after 700 ms")
+            page.locator("#token").fill(stale_bench.token)
+            page.locator("#token-form button").click()
+            expect(page.locator("#access")).to_have_text("token set: writes enabled")
+            form = page.locator('form[data-write="v_cmd"]')
+            form.locator("input").fill("0.8")
+            form.locator("button").click()
+            expect(page.locator("#write-message")).to_contain_text("v_cmd set to 0.800")
+            # no further write: 700 ms on, the cart reads the default and the page says so
+            expect(row).to_have_attribute("data-stale", "true", timeout=10_000)
+            last = row.locator(".last-written")
+            expect(last).to_have_text("stale; last written 0.800")
+            assert cart_state(page, stale_bench.url)["fields"]["v_cmd"] == 0.0
+            greyed = last.evaluate("(node) => getComputedStyle(node).color")
+            value_color = row.locator(".value").evaluate("(node) => getComputedStyle(node).color")
+            assert greyed != value_color, (greyed, value_color)
+            # the next write lifts it
+            form.locator("button").click()
+            expect(row).to_have_attribute("data-stale", "false")
+            expect(last).to_have_text("")
+        finally:
+            browser.close()
