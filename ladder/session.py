@@ -313,7 +313,7 @@ def start_recording(settings: Any, host: CartHost, run: CartRun, peers: Any) -> 
         peers.start_sampling(RECORDED_DEVICES_INTERVAL_S)
         device_source = peers.take_samples
     run_info = {"command": "bench" if run.bench_table is not None else "run", "target": run.target,
-                "config": run.config_path}
+                "config": run.config_path, "effective_config": run.raw_config}
     return Recording(host, settings, run_info=run_info, device_source=device_source).start()
 
 

@@ -28,6 +28,11 @@ Topics (JSON messages, JSON schemas; Foxglove plots any number in them):
   its end ``fault_end`` with {``device``, ``fault``}: what it takes to inject them again.
 - ``/ladder/devices``: the simulated devices' states on a bench (``SIM:DEVICE`` -> values).
 
+Metadata ``ladder.run``: the cart, its fields and loops, what the run was (``command``,
+``target``, ``config``, a scenario's name, ``source`` and ``seed``) and ``effective_config``, the
+config the run started with as JSON (after a scenario's ``[config]`` table, its ``${NAME.KEY}``
+placeholders as written), so that a replay needs none of its files.
+
 Log times are nanoseconds since the epoch: the host's monotonic clock plus one offset taken
 when the recording starts, so ticks, samples and events keep their order and spacing even if
 the wall clock is stepped during the run (a toast keeps the wall-clock time it was posted at).
@@ -208,6 +213,13 @@ def check_settings(settings: RecordingSettings) -> dict[str, Any]:
     return factories
 
 
+def _metadata_text(value: Any) -> str:
+    """A run-info value as MCAP metadata holds it: text as it is, a table or list as JSON."""
+    if isinstance(value, (Mapping, list, tuple)):
+        return compact_json(value).decode()
+    return str(value)
+
+
 def _json_type(value: Any) -> str | list[str]:
     if isinstance(value, bool):
         return "boolean"
@@ -306,7 +318,8 @@ class Recording:
     """Records a host's run (see the module docstring). ``start()`` before ``host.start()``,
     ``stop()`` after ``host.stop()``.
 
-    ``run_info``: what the run is (command, target, config, scenario), kept as metadata.
+    ``run_info``: what the run is (command, target, config, scenario), kept as metadata; a table
+    or list in it (``effective_config``: the run's config after a scenario's ``[config]``) as JSON.
     ``device_source``: a callable returning ``[(time.monotonic(), {device: values})]`` since its
     last call (a bench's ``take_samples``), polled every 0.1 s; or push samples with
     :meth:`add_devices`. ``recorders``: also start the ``ladder.recorders`` group's recorders.
@@ -401,7 +414,7 @@ class Recording:
                                    for runner in self._runners]).decode(),
             "sample_hz": f"{self.sample_hz:g}",
             "started_ns": str(time.monotonic_ns() + self._offset_ns),
-            **{key: str(value) for key, value in self._run_info.items() if value is not None},
+            **{key: _metadata_text(value) for key, value in self._run_info.items() if value is not None},
         })
         try:
             stream.open()

@@ -84,10 +84,11 @@ class ReplayResult:
         plan = self.plan
         data = plan.recording
         mode = "bench" if plan.bench_recording else "field"
+        patched = f" with the [config] of scenario {plan.scenario_name!r}" if plan.config_patch else ""
+        where = (f"the config recorded with it ({plan.run.config_path}{patched})" if plan.config_recorded
+                 else f"{plan.run.config_path}{patched}")
         lines = [f"replay of {data.path} ({mode} recording of cart {data.run.get('cart', '?')}, "
-                 f"{plan.duration_s:.1f} s): cart {plan.run.cart_class.__name__} ({plan.run.target}) on "
-                 f"{plan.run.config_path}" + (f" with the [config] of scenario {plan.scenario.name!r}"
-                                               if plan.scenario is not None and plan.scenario.config_patch else ""),
+                 f"{plan.duration_s:.1f} s): cart {plan.run.cart_class.__name__} ({plan.run.target}) on {where}",
                  f"  replayed {len(plan.writes)} writes and {len(plan.faults)} faults; "
                  + (f"new run recorded to {self.run.recording_path}" if self.run.kept
                     else "new run not kept (--record FILE.mcap keeps it)")]
@@ -112,7 +113,8 @@ class ReplayResult:
             lines.append(f"FAIL replay of {data.path.name}: {failed} of "
                          f"{len(self.series) + (self.toasts is not None)} compared diverged"
                          + (f" (first: {where})" if where else "")
-                         + (" ; the run failed" if self.run.error is not None else ""))
+                         + (" ; the run failed" if self.run.error is not None else "")
+                         + ("; a field recording: what the world did is not replayed" if mode == "field" else ""))
         return lines
 
     def report(self) -> str:

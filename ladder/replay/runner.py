@@ -3,10 +3,16 @@ its bench config, the new run recorded.
 
 :func:`plan_replay` reads the recording and checks everything before anything starts: the cart
 (the recording's, or ``cart=``) has every upper IO field the recording writes and takes each
-value; the bench config (``config=``; else, for a scenario's recording, the scenario's config
-with its ``[config]`` table; else the recorded config when it is a bench config; else the cart's
-own bench config) has a ``[bench]`` table whose simulators offer every recorded fault. Errors
-are :class:`LadderError` naming the recording, the time and the field or fault.
+value; the bench config (``config=``; else the config the run was recorded with, kept in the
+recording's metadata as ``effective_config``, when it is a bench config: a bench's, or a
+scenario's with its ``[config]`` table, whether or not their files are still there; else, for an
+older recording without it, the scenario's file with its ``[config]`` table, or the recorded
+config file when it is a bench config; else the cart's own bench config) has a ``[bench]`` table
+whose simulators offer every recorded fault. Errors are :class:`LadderError` naming the
+recording, the time and the field or fault.
+
+A field recording (``ladder run --record`` on real drives) holds the writes but not what the
+world did (a battery running low, a drive faulting): those are not replayed, and the plan says so.
 
 :func:`run_replay` runs the plan: simulators, host, a recording of the new run, then on a thread
 of its own each write (``host.write_field(..., source="replay")``) and each fault
@@ -17,6 +23,8 @@ own script is not run: the recorded writes are the script.
 
 from __future__ import annotations
 
+import copy
+import json
 import logging
 import threading
 import time
@@ -56,8 +64,28 @@ class ReplayPlan:
     writes: list[RecordedWrite]
     faults: list[RecordedFault]
     duration_s: float
-    scenario: Any = None  # the scenario whose recording this is (its config patch), or None
+    scenario: Any = None  # the scenario file loaded for an older recording (its config patch), or None
     notes: list[str] = field(default_factory=list)
+    #: The run's config is the one recorded with it (``effective_config``), not read from a file.
+    config_recorded: bool = False
+
+    @property
+    def scenario_name(self) -> str | None:
+        """The scenario the recording was made of (also through a replay of it), or None."""
+        if self.scenario is not None:
+            return str(self.scenario.name)
+        return self.recording.run.get("scenario")
+
+    @property
+    def config_patch(self) -> dict[str, Any]:
+        """That scenario's ``[config]`` table in the replay's config ({} for none, or a config
+        given with ``--config``)."""
+        if self.scenario is not None:
+            return dict(self.scenario.config_patch)
+        if not self.config_recorded:
+            return {}
+        patch = _json_metadata(self.recording, "config_patch")
+        return patch if isinstance(patch, dict) else {}
 
     @property
     def device_interval_s(self) -> float:
@@ -91,6 +119,34 @@ def _recorded_writes(data: RecordingData) -> list[RecordedWrite]:
         if event.kind == "set" and isinstance(event.detail.get("values"), dict):
             older += [RecordedWrite(event.time, name, value, None, "set") for name, value in event.detail["values"].items()]
     return older
+
+
+def _json_metadata(data: RecordingData, key: str) -> Any:
+    """A JSON value of the recording's ``ladder.run`` metadata, or None (absent or unreadable)."""
+    text = data.run.get(key)
+    if not text:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        logger.warning("%s: its ladder.run metadata %s is not JSON: left out", data.path, key)
+        return None
+
+
+def recorded_config(data: RecordingData) -> dict[str, Any] | None:
+    """The config the recorded run started with (after a scenario's ``[config]``), or None for a
+    recording made before recordings kept it."""
+    config = _json_metadata(data, "effective_config")
+    return config if isinstance(config, dict) else None
+
+
+def _recorded_config_run(data: RecordingData, target: str, config: dict[str, Any]) -> CartRun:
+    """The cart run on the config recorded with ``data`` (read from no file)."""
+    run = CartRun(target, None, bench=False, patch=lambda _nothing: copy.deepcopy(config))
+    run.bench_table = (run.raw_config or {}).get("bench")
+    run.config_path = data.run.get("config")
+    run.source = f"{data.path}: the config recorded with it"
+    return run
 
 
 def _scenario_of(data: RecordingData, cart: str | None) -> Any:
@@ -138,11 +194,20 @@ def plan_replay(path: str | Path, *, cart: str | None = None, config: str | None
     notes = [f"note: {problem}" for problem in data.problems]
     writes = _recorded_writes(data)
     _check_cart(data, load_cart_class(target), writes)  # before its config: another cart's is said so
-    scenario = None if config is not None else _scenario_of(data, cart)
-    if scenario is not None:
-        run = scenario.run
+    scenario = None
+    recorded = recorded_config(data) if config is None else None
+    config_recorded = recorded is not None and recorded.get("bench") is not None
+    if recorded is not None and config_recorded:
+        run = _recorded_config_run(data, target, recorded)
+        source = data.run.get("source")
+        if data.run.get("command") == "scenario" and source and not Path(source).is_file():
+            notes.append(f"note: the scenario file {source} is not there: replaying on the config recorded with it")
     else:
-        run = CartRun(target, config or _bench_config_path(data, target, notes), bench=True)
+        scenario = None if config is not None else _scenario_of(data, cart)
+        if scenario is not None:
+            run = scenario.run
+        else:
+            run = CartRun(target, config or _bench_config_path(data, target, notes), bench=True)
     if run.bench_table is None:
         raise LadderError(f"{run.source}: has no [bench] table: a replay runs on the simulated peers a bench "
                           "config names")
@@ -158,7 +223,13 @@ def plan_replay(path: str | Path, *, cart: str | None = None, config: str | None
     recorded_cart = data.run.get("cart")
     if recorded_cart != run.cart_class.__name__:
         notes.append(f"note: a recording of cart {recorded_cart}, replayed on {run.cart_class.__name__}")
-    return ReplayPlan(data, run, writes, faults, recorded_stop_s(data), scenario, notes)
+    plan = ReplayPlan(data, run, writes, faults, recorded_stop_s(data), scenario, notes,
+                      config_recorded=config_recorded)
+    if not plan.bench_recording:
+        notes.append(f"note: a field recording: its {len(writes)} writes are replayed, not what the world did (a "
+                     "battery running low, a drive faulting, a cable cut are not in it); a decision the world "
+                     "caused diverges, so compare those the writes decide (--compare)")
+    return plan
 
 
 def _check_cart(data: RecordingData, cart_class: type, writes: list[RecordedWrite]) -> None:
@@ -218,8 +289,9 @@ def run_replay(plan: ReplayPlan, record: RecordingSettings, stop: threading.Even
         peers.start_sampling(interval_s)
         recording = Recording(host, record, run_info={
             "command": "replay", "replay_of": str(plan.recording.path), "target": run.target,
-            "config": run.config_path, "scenario": plan.scenario.name if plan.scenario is not None else None,
-            "source": plan.scenario.source if plan.scenario is not None else None,
+            "config": run.config_path, "scenario": plan.scenario_name,
+            "source": plan.scenario.source if plan.scenario is not None else plan.recording.run.get("source"),
+            "effective_config": run.raw_config, "config_patch": plan.config_patch or None,
         }).start()
         try:
             host.start()

@@ -2,7 +2,8 @@
 regression test in one command: ``ladder replay R.mcap --save-scenario R.scenario.toml``.
 
 - ``[scenario]``: the replay's cart and bench config (relative to the file), its duration;
-  ``[config]``: the scenario's own table when the recording was a scenario's;
+  ``[config]``: the scenario's own table when the recording was a scenario's (kept in the
+  recording, so also when its file is gone);
 - each recorded write as a ``[[step]]`` with ``at_s`` and ``set`` (writes within 1 ms of each
   other in one step), each fault and fault end as a step with ``fault`` (its end as the ending
   kind, at its recorded time);
@@ -98,9 +99,9 @@ def save_scenario(result: ReplayResult, path: str | Path, tolerances: Tolerances
         f"config = {_toml_value(_relative(plan.run.config_path, folder))}",
         f"duration_s = {duration_s:g}",
     ]
-    if plan.scenario is not None and plan.scenario.config_patch:
+    if plan.config_patch:
         lines += ["", "[config]"] + [f"{_toml_key(key)} = {_toml_value(value)}"
-                                     for key, value in plan.scenario.config_patch.items()]
+                                     for key, value in plan.config_patch.items()]
     steps: list[tuple[float, int, str]] = []
     groups: list[tuple[float, dict[str, Any]]] = []
     for write in plan.writes:
