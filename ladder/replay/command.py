@@ -28,8 +28,9 @@ def add_replay_command(commands: argparse._SubParsersAction) -> None:  # type: i
     )
     replay.add_argument("recording", help="the recording (FILE.mcap of ladder run|bench --record)")
     replay.add_argument("--cart", metavar="CART", help="replay on this cart (default: the recorded one)")
-    replay.add_argument("--config", metavar="FILE", help="the bench config to replay on (default: a scenario's own, "
-                                                         "the recorded bench config, else the cart's bench config)")
+    replay.add_argument("--config", metavar="FILE", help="the bench config to replay on (default: the config the run "
+                                                         "was recorded with when it is a bench config, a scenario's "
+                                                         "with its [config]; else the cart's bench config)")
     replay.add_argument("--record", metavar="OUT.mcap", help="keep the new run's recording there")
     replay.add_argument("--compare", metavar="SERIES,...",
                         help="what to compare: field names, SIM:DEVICE.key, patterns, 'toasts'; each +NAME / -NAME "
