@@ -172,6 +172,31 @@ class HostCore:
             logger.error("cart %s: shutdown() failed: %s", name, error_message(error), exc_info=error)
             self.toasts.post(f"shutdown() failed: {error_message(error)}", None, level="error")
 
+    def inject_loop_fault(
+        self, loop: str, *, count: int | None = None, for_s: float | None = None,
+        message: str = "injected loop fault",
+    ) -> None:
+        """Make loop ``loop``'s ticks raise in place of calling ``operation()``: the next ``count``
+        ticks, or every tick for ``for_s`` seconds from now (give one). The loop fails as on its
+        own exception (logged, toasted ``"Ladder broken: <message>"``, restarted or ended as
+        its parameters say); the cart is not touched. A later call replaces an earlier one.
+        """
+        runner = next((runner for runner in self._runners if runner.name == loop), None)
+        if runner is None:
+            raise ValueError(f"cart {self.cart_class.__name__} has no loop {loop!r} "
+                             f"(loops: {', '.join(r.name for r in self._runners) or 'none'})")
+        if (count is None) == (for_s is None):
+            raise ValueError(f"inject_loop_fault({loop!r}): give count or for_s (one of them)")
+        if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
+            raise ValueError(f"inject_loop_fault({loop!r}): count must be an integer >= 1, got {count!r}")
+        if for_s is not None and not (isinstance(for_s, (int, float)) and not isinstance(for_s, bool)
+                                      and 0 < for_s < float("inf")):
+            raise ValueError(f"inject_loop_fault({loop!r}): for_s must be a number of seconds > 0, got {for_s!r}")
+        runner.inject_fault(message, count=count,
+                            for_ns=None if for_s is None else round(for_s * 1e9))
+        logger.info("cart %s: loop %s: fault injected (%s)", self.cart_class.__name__, loop,
+                    f"{count} tick(s)" if count is not None else f"for {for_s:g} s")
+
     def stats(self) -> dict[str, LoopStats]:
         """Per-loop statistics keyed by the loop class's name; readable before, while and after."""
         return {runner.name: runner.snapshot() for runner in self._runners}

@@ -67,6 +67,11 @@ def _log_repeats(text: str, arguments: tuple[Any, ...], kind: tuple[str, str], t
     )
 
 
+class InjectedLoopFault(Exception):
+    """What a loop's tick raises in place of ``operation()`` while a fault is injected
+    (:meth:`ladder.host.HostCore.inject_loop_fault`)."""
+
+
 def loop_phases_ns(intervals_ns: list[int]) -> list[int]:
     """Each loop's phase: where in the fastest loop's interval its ticks fall.
 
@@ -128,6 +133,11 @@ class LoopRunner:
         self._log_folder = RepeatFolder()
         self._log_lock = threading.Lock()
         self._restart_logged = True  # whether the failure before the pending restart was logged
+        # An injected fault (inject_loop_fault): ticks left to fail, or the clock it fails until.
+        self._fault_lock = threading.Lock()
+        self._fault_ticks = 0
+        self._fault_until_ns: int | None = None
+        self._fault_message = ""
 
     # --- set-up -------------------------------------------------------------------------------
 
@@ -165,6 +175,25 @@ class LoopRunner:
         )
         self.begin(now_ns)
 
+    def inject_fault(self, message: str, count: int | None = None, for_ns: int | None = None) -> None:
+        """Make the next ``count`` ticks, or every tick for ``for_ns`` from now, raise
+        :class:`InjectedLoopFault` (with ``message``) in place of calling ``operation()``."""
+        with self._fault_lock:
+            self._fault_message = message
+            self._fault_ticks = count or 0
+            self._fault_until_ns = None if for_ns is None else self.clock_ns() + for_ns
+
+    def _injected_failure(self, started_ns: int) -> InjectedLoopFault | None:
+        with self._fault_lock:
+            if self._fault_ticks > 0:
+                self._fault_ticks -= 1
+                return InjectedLoopFault(self._fault_message)
+            if self._fault_until_ns is not None:
+                if started_ns < self._fault_until_ns:
+                    return InjectedLoopFault(self._fault_message)
+                self._fault_until_ns = None
+        return None
+
     def run_tick(self, due_ns: int, started_ns: int) -> None:
         """Run one tick that was due at ``due_ns`` and starts now, at ``started_ns``."""
         logic = self.logic
@@ -178,6 +207,9 @@ class LoopRunner:
         failure: Exception | None = None
         try:
             logic.priority_actions.run_pending()
+            injected = self._injected_failure(started_ns)
+            if injected is not None:
+                raise injected
             logic.operation(iteration)
         except Exception as error:
             failure = error
