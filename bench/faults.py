@@ -220,6 +220,15 @@ DEVICE_KEYS: dict[str, tuple[str, ...]] = {
     "serial controller": ("connected", "garbage", "silent", "requests", "error_replies"),
     "serial axis": ("enabled", "axis_state", "commanded_velocity", "actual_velocity", "error"),
 }
+#: Per drive kind, what its observed keys read once the cart's ``shutdown()`` left it safe:
+#: ``(key, comparison, operand)``, every one must hold (a position servo has no velocity command:
+#: disabled, it holds where it stands).
+DRIVE_SAFE_KEYS: dict[str, tuple[tuple[str, str, Any], ...]] = {
+    "canopen drive": (("enabled", "equals", False), ("commanded_velocity", "equals", 0)),
+    "modbus drive": (("enabled", "equals", False), ("commanded_velocity", "equals", 0)),
+    "modbus servo": (("enabled", "equals", False),),
+    "serial axis": (("enabled", "equals", False), ("commanded_velocity", "equals", 0)),
+}
 #: What a device's velocities are in: motor rpm for every kind.
 VELOCITY_UNIT = "rpm"
 
@@ -395,6 +404,13 @@ class BenchVocabulary:
         commanded velocities."""
         return [f"{device.full_name}.commanded_velocity" for device in self.devices.values()
                 if "commanded_velocity" in DEVICE_KEYS[device.kind] and device.detail.get("motor", 0) == 0]
+
+    def after_shutdown_checks(self) -> list[tuple[str, str, str, Any]]:
+        """What a scenario checks of every simulated drive after the cart's ``shutdown()``:
+        ``(device, key, comparison, operand)``: disabled, and zero commanded (see
+        :data:`DRIVE_SAFE_KEYS`)."""
+        return [(device.full_name, key, comparison, operand) for device in self.devices.values()
+                for key, comparison, operand in DRIVE_SAFE_KEYS.get(device.kind, ())]
 
     def describe(self) -> str:
         """Every device with its faults and keys, as the scenario guide lists them."""

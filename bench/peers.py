@@ -490,12 +490,13 @@ class BenchPeers:
             samples.append((now, devices))
         return samples
 
-    def observe(self) -> dict[str, dict[str, Any]]:
+    def observe(self, fresh: bool = False) -> dict[str, dict[str, Any]]:
         """Every simulated device's state: read now in this process, the latest sample from the
-        child (when sampling, else asked for now)."""
+        child (when sampling and not ``fresh``, else asked for now)."""
         devices: dict[str, dict[str, Any]] = {}
         if self._remote:
-            devices.update(self._latest_child_sample or self._ask_child({"command": "observe"})["devices"])
+            latest = None if fresh else self._latest_child_sample
+            devices.update(latest or self._ask_child({"command": "observe"})["devices"])
         for control in self._controls.values():
             devices.update(control.observe())
         return devices

@@ -287,7 +287,7 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
     0 when every expectation of every scenario held, 1 when one did not (or a run failed),
     2 when a scenario file is bad (every file is checked before any runs).
     """
-    from ladder.scenario import ScenarioError, load_scenario
+    from ladder.scenario import ScenarioError, load_scenarios
     from ladder.scenario.junit import write_junit
 
     plot_target = Path(arguments.plot) if arguments.plot else None
@@ -301,7 +301,7 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
     bad = False
     for path in arguments.scenario:
         try:
-            scenarios.append(load_scenario(path, seed=arguments.seed))
+            scenarios.extend(load_scenarios(path, seed=arguments.seed))  # a [table]: one per row
         except ScenarioError as error:
             print(f"ladder: {error}", file=sys.stderr)
             bad = True
@@ -330,7 +330,7 @@ def command_scenarios(arguments: argparse.Namespace) -> int:
 
 
 def _run_one_scenario(scenario: Any, scenarios: Sequence[Any], plot_target: Path | None,
-                      records: dict[str, Any], stop: threading.Event) -> Any:
+                      records: dict[int, Any], stop: threading.Event) -> Any:
     """Run one scenario of ``ladder bench --scenario``, printing its verdict; its result."""
     from ladder.scenario import run_scenario
 
@@ -340,9 +340,9 @@ def _run_one_scenario(scenario: Any, scenarios: Sequence[Any], plot_target: Path
             plot = plot_target
         else:
             plot_target.mkdir(parents=True, exist_ok=True)
-            plot = plot_target / f"{Path(scenario.source).name.removesuffix('.scenario.toml')}.png"
+            plot = plot_target / f"{scenario.stem}.png"
     print(f"scenario {scenario.name!r}: running {scenario.duration_s:g} s (seed {scenario.seed})", flush=True)
-    result = run_scenario(scenario, plot=plot, record=records.get(scenario.source), stop=stop)
+    result = run_scenario(scenario, plot=plot, record=records.get(id(scenario)), stop=stop)
     print(result.report(), flush=True)
     if result.plot_path is not None:
         print(f"timeline picture: {result.plot_path}", flush=True)
@@ -351,22 +351,18 @@ def _run_one_scenario(scenario: Any, scenarios: Sequence[Any], plot_target: Path
     return result
 
 
-def _scenario_recordings(arguments: argparse.Namespace, scenarios: Sequence[Any]) -> dict[str, Any]:
+def _scenario_recordings(arguments: argparse.Namespace, scenarios: Sequence[Any]) -> dict[int, Any]:
     """``--record``'s settings per scenario: FILE.mcap for one scenario, else DIR/<scenario>.mcap."""
     if arguments.record is None:
         return {}
     target = Path(arguments.record)
     if len(scenarios) == 1 and target.suffix.lower() == ".mcap":
-        return {scenarios[0].source: recording_settings(arguments)}
+        return {id(scenarios[0]): recording_settings(arguments)}
     if target.suffix.lower() == ".mcap":
         raise LadderError(f"--record {arguments.record!r}: {len(scenarios)} scenarios need a folder "
                           "(each is recorded to DIR/<scenario>.mcap)")
     target.mkdir(parents=True, exist_ok=True)
-    return {
-        scenario.source: recording_settings(
-            arguments, target / f"{Path(scenario.source).name.removesuffix('.scenario.toml').removesuffix('.toml')}.mcap")
-        for scenario in scenarios
-    }
+    return {id(scenario): recording_settings(arguments, target / f"{scenario.stem}.mcap") for scenario in scenarios}
 
 
 def command_sim(arguments: argparse.Namespace) -> int:

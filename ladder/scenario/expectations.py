@@ -9,7 +9,14 @@ Each judgement says pass or fail, the value it saw and when:
   first one that did not, and when.
 - ``toast`` within: the first toast matching in the window; a fail lists the toasts it saw there.
 - ``no_toast``: the first toast matching in the window is the failure.
-- ``loop``: each named statistic of the loop (or of every loop, ``"*"``) at the end of the run.
+- ``loop``: each named statistic of the loop (or of every loop, ``"*"``) at the end of the run;
+  with a ``key`` (``state``, ``iteration``, ...), its timeline series, judged as a value is.
+- ``when``: the window opens at the first moment at or after the step that the condition holds
+  (a value: the first sample meeting it, the one holding at the step counting at the step; a
+  toast: the first matching one), ``after_s`` after that; a condition that never holds before the
+  run's end fails the expectation, saying so. A ``throughout`` window that would then run past
+  the run's end fails (the evidence is not whole); a ``within`` one is judged up to the end.
+- after shutdown: each value as the cart's ``shutdown()`` left it (read once it returned).
 
 A window with no sample of its series fails, saying so (a series the run never recorded).
 """
@@ -20,7 +27,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from ladder.scenario.model import Expectation
+from ladder.scenario.model import Condition, Expectation
 from ladder.scenario.timeline import Timeline
 
 
@@ -40,9 +47,10 @@ class ExpectationResult:
         return self.expectation.step
 
     def describe(self) -> str:
-        """``step 3 PASS/FAIL <expectation>: <what was seen, when>``."""
+        """``step 3 PASS/FAIL <expectation>: <what was seen, when>`` (``after shutdown PASS ...``)."""
         verdict = "PASS" if self.passed else "FAIL"
-        return f"step {self.step} {verdict} {self.expectation.describe()}: {self.reason}"
+        where = "after shutdown" if self.step == 0 else f"step {self.step}"
+        return f"{where} {verdict} {self.expectation.describe()}: {self.reason}"
 
 
 def shown(value: Any) -> str:
@@ -57,15 +65,58 @@ def _at(t: float | None) -> str:
 
 def judge(expectation: Expectation, timeline: Timeline) -> ExpectationResult:
     """Judge ``expectation`` on ``timeline``; its step's time is ``timeline.step_times``."""
+    if expectation.mode == "after_shutdown":
+        return _judge_after_shutdown(expectation, timeline)
     anchor = timeline.step_times.get(expectation.step)
     window = expectation.window(anchor if anchor is not None else 0.0, timeline.duration_s)
     if anchor is None and expectation.mode != "at_end":
         return ExpectationResult(expectation, False, None, None, window, "the step never ran")
-    if expectation.subject == "loop":
+    if expectation.when is not None:
+        opened = _condition_time(expectation.when, timeline, anchor)
+        if opened is None:
+            return ExpectationResult(expectation, False, None, None, window,
+                                     f"{expectation.when.describe()} never held from {anchor:.3f} s to the "
+                                     f"run's end ({timeline.duration_s:.3f} s): the window never opened")
+        window = expectation.window(opened, timeline.duration_s)
+        start, end = window
+        if start > end:
+            return ExpectationResult(expectation, False, None, None, window,
+                                     f"{expectation.when.describe()} first held at {opened:.3f} s, after the "
+                                     f"window's end ({end:.3f} s)")
+        if end > timeline.duration_s + 1e-9:
+            if expectation.mode == "throughout":
+                return ExpectationResult(expectation, False, None, None, window,
+                                         f"{expectation.when.describe()} first held at {opened:.3f} s: the window "
+                                         f"would end at {end:.3f} s, after the run's end "
+                                         f"({timeline.duration_s:.3f} s)")
+            window = (start, timeline.duration_s)
+    if expectation.subject == "loop" and expectation.mode == "at_end":
         return _judge_loop(expectation, timeline, window)
     if expectation.subject in ("toast", "no_toast"):
         return _judge_toast(expectation, timeline, window)
     return _judge_values(expectation, timeline, window)
+
+
+def _condition_time(condition: Condition, timeline: Timeline, start: float) -> float | None:
+    """When ``condition`` first holds at or after ``start`` (None: never before the run's end)."""
+    if condition.subject == "toast":
+        toast = timeline.first_toast(condition.series, start, condition.level)
+        return None if toast is None or toast.time > timeline.duration_s else toast.time
+    for t, value in timeline.samples(condition.series, start, timeline.duration_s):
+        if condition.holds(value):
+            return t
+    return None
+
+
+def _judge_after_shutdown(expectation: Expectation, timeline: Timeline) -> ExpectationResult:
+    window = (timeline.duration_s, timeline.duration_s)
+    values = timeline.after_shutdown
+    if expectation.series not in values:
+        reason = timeline.after_shutdown_error or f"no value of {expectation.series} was read after shutdown()"
+        return ExpectationResult(expectation, False, None, None, window, reason)
+    value = values[expectation.series]
+    return ExpectationResult(expectation, _holds(expectation, value), value, None, window,
+                             f"{shown(value)} after shutdown()")
 
 
 def _holds(expectation: Expectation, value: Any) -> bool:

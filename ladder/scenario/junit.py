@@ -1,6 +1,7 @@
 """The JUnit XML report of scenario runs, as CI systems display it.
 
-One ``<testsuite>`` per scenario (its name, with the seed, cart and config as properties), one
+One ``<testsuite>`` per scenario, and per row of a scenario table (its name, with the seed, cart,
+config and row as properties), one
 ``<testcase>`` per expectation (``step N: <expectation>``; a ``<failure>`` with what was seen and
 when), one per step that went wrong running (an ``<error>``), and one for a run that failed as a
 whole (simulators, ``init()``). The verdict lines go to ``<system-out>``.
@@ -22,11 +23,14 @@ def junit_tree(results: Sequence[ScenarioResult]) -> ElementTree.ElementTree:
     for result in results:
         scenario = result.scenario
         classname = f"scenario.{Path(scenario.source).name.removesuffix('.toml').replace('.', '_')}"
+        if scenario.row is not None:
+            classname += f".row{scenario.row}"
         suite = ElementTree.SubElement(root, "testsuite", name=scenario.name)
         properties = ElementTree.SubElement(suite, "properties")
         for name, value in (("seed", scenario.seed), ("file", scenario.source),
                             ("cart", getattr(scenario.cart_class, "__qualname__", str(scenario.cart_target))),
-                            ("config", scenario.config_path or ""), ("duration_s", f"{scenario.duration_s:g}")):
+                            ("config", scenario.config_path or ""), ("duration_s", f"{scenario.duration_s:g}"),
+                            *((("row", f"{scenario.row}: {scenario.row_name}"),) if scenario.row is not None else ())):
             ElementTree.SubElement(properties, "property", name=name, value=str(value))
         counts = {"tests": 0, "failures": 0, "errors": 0}
         if result.error is not None:
@@ -57,7 +61,8 @@ def junit_tree(results: Sequence[ScenarioResult]) -> ElementTree.ElementTree:
                 counts["errors"] += 1
         for expectation in result.expectations:
             case = ElementTree.SubElement(suite, "testcase", classname=classname,
-                                          name=f"step {expectation.step}: {expectation.expectation.describe()}")
+                                          name=(f"step {expectation.step}" if expectation.step else "after shutdown")
+                                          + f": {expectation.expectation.describe()}")
             counts["tests"] += 1
             if not expectation.passed:
                 counts["failures"] += 1

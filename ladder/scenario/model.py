@@ -73,8 +73,18 @@ MIN_SAMPLE_MS, MAX_SAMPLE_MS = 1.0, 10_000.0
 MAX_STEPS = 10_000
 MAX_SCENARIO_BYTES = 1024 * 1024
 SCENARIO_KEYS = ("name", "cart", "config", "duration_s", "seed", "plot", "sample_ms", "description")
-STEP_KEYS = ("at_s", "name", "set", "fault", "expect")
+STEP_KEYS = ("at_s", "name", "set", "fault", "expect", "every_s", "until_s", "count", "refused")
 FAULT_KEYS = ("simulator", "device", "kind", "for_s")
+LOOP_FAULT_KEYS = ("loop", "kind", "count", "for_s", "message")
+#: Bounds of a repeating step (``every_s``), and of a scenario table's rows.
+MIN_EVERY_S = 0.005
+MAX_REPEATS = 100_000
+MAX_ROWS = 1000
+TABLE_KEYS = ("columns", "rows", "names")
+AFTER_SHUTDOWN_KEYS = ("drives_safe", "expect")
+#: A loop's values on the timeline, as ``loop:NAME.KEY`` (what a timed loop expectation reads).
+LOOP_SERIES_KEYS = ("state", "iteration", "ticks", "restarts", "errors")
+_PLACEHOLDER = re.compile(r"\$\{([^}]*)\}")
 COMPARISONS = ("equals", "not_equals", "at_least", "at_most", "above", "below", "matches")
 #: The operand of ``equals`` / ``not_equals`` that stands for an unknown value (None in Python,
 #: null in JSON): TOML has no null.
@@ -166,7 +176,7 @@ class Expectation:
     step's time and lasts ``span_s`` (None: to the end of the run), or ends at ``until_s``.
     """
 
-    step: int  # 1-based step number
+    step: int  # 1-based step number; 0 for an after-shutdown expectation
     number: int  # 1-based within the step
     subject: str
     series: str
@@ -178,10 +188,13 @@ class Expectation:
     level: str | None = None
     loop_checks: tuple[tuple[str, Comparison], ...] = ()
     label: str = ""
+    #: A condition whose first holding (at or after the step) opens the window instead of the step.
+    when: Condition | None = None
 
     def window(self, anchor_s: float, duration_s: float) -> tuple[float, float]:
-        """The expectation's window in seconds since the loops started, for a step at ``anchor_s``."""
-        if self.mode == "at_end":
+        """The expectation's window in seconds since the loops started, for a step (or, with
+        ``when``, the condition's first holding) at ``anchor_s``."""
+        if self.mode in ("at_end", "after_shutdown"):
             return duration_s, duration_s
         start = anchor_s + self.after_s
         if self.until_s is not None:
@@ -192,7 +205,9 @@ class Expectation:
         """The expectation in a line: what is compared, how, and when."""
         if self.label:
             return self.label
-        if self.subject == "loop":
+        if self.mode == "after_shutdown":
+            return f"{self.series} " + " and ".join(c.describe() for c in self.comparisons) + " after shutdown()"
+        if self.subject == "loop" and self.mode == "at_end":
             checks = ", ".join(f"{key} {comparison.describe()}" for key, comparison in self.loop_checks)
             return f"loop {self.series}: {checks} at the end"
         if self.subject in ("toast", "no_toast"):
@@ -212,9 +227,31 @@ class Expectation:
             when = "before the end of the run"
         else:
             when = f"within {self.span_s:g} s"
+        anchor = "the step" if self.when is None else f"{self.when.describe()} (first at or after the step)"
         if self.after_s:
-            when += f", from {self.after_s:g} s after the step"
+            when += f", from {self.after_s:g} s after {anchor}"
+        elif self.when is not None:
+            when += f", from when {anchor}"
         return f"{what} {when}"
+
+
+@dataclass(frozen=True)
+class Condition:
+    """What opens a response check's window (``when``): a value meeting its comparisons (a field,
+    ``SIM:DEVICE.key``, ``loop:NAME.key``) or a toast matching ``series`` (a regular expression)."""
+
+    subject: str  # "value" or "toast"
+    series: str
+    comparisons: tuple[Comparison, ...] = ()
+    level: str | None = None
+
+    def holds(self, value: Any) -> bool:
+        return all(comparison.holds(value) for comparison in self.comparisons)
+
+    def describe(self) -> str:
+        if self.subject == "toast":
+            return f"a toast matching {self.series!r}" + (f" at level {self.level}" if self.level else "")
+        return f"{self.series} " + " and ".join(comparison.describe() for comparison in self.comparisons)
 
 
 @dataclass(frozen=True)
@@ -228,8 +265,15 @@ class Fault:
     arguments: dict[str, Any]
     for_s: float | None = None
     ends: str | None = None
+    #: A loop fault (``fault = { loop = "Control", kind = "raise" }``): the loop, and how many ticks.
+    loop: str | None = None
+    count: int | None = None
+    message: str = ""
 
     def describe(self) -> str:
+        if self.loop is not None:
+            how = f"{self.count} tick(s)" if self.count is not None else f"for {self.for_s:g} s"
+            return f"fault loop {self.loop} raise {how}"
         arguments = "".join(f" {name}={_shown(value)}" for name, value in self.arguments.items() if value is not None)
         duration = f" for {self.for_s:g} s (then {self.ends})" if self.for_s is not None else ""
         return f"fault {self.device} {self.kind}{arguments}{duration}"
@@ -246,14 +290,42 @@ class Step:
     expect: tuple[Expectation, ...] = ()
     name: str = ""
     drawn: bool = False  # at_s was drawn with the seed
+    #: A repeating step: every ``every_s`` from ``at_s``, ``len(repeats)`` times; each repeat's
+    #: values (``repeats[0]`` is ``set``; a ramp differs from repeat to repeat).
+    every_s: float | None = None
+    repeats: tuple[dict[str, Any], ...] = ()
+    ramps: dict[str, tuple[Any, Any]] = field(default_factory=dict)
+    #: The writes must be refused at run time (the values are not checked at load).
+    refused: bool = False
+
+    @property
+    def count(self) -> int:
+        """How many times the step runs."""
+        return max(1, len(self.repeats))
+
+    def repeat_times(self) -> list[float]:
+        """When each repeat is due, in seconds after the loops started."""
+        if self.every_s is None:
+            return [self.at_s]
+        return [self.at_s + index * self.every_s for index in range(self.count)]
+
+    def values(self, repeat: int) -> dict[str, Any]:
+        """The values written by repeat ``repeat`` (0-based)."""
+        return self.repeats[repeat] if self.repeats else self.set
 
     def describe_actions(self) -> str:
         parts = []
         if self.set:
-            parts.append("set " + ", ".join(f"{name} = {value!r}" for name, value in self.set.items()))
+            shown = {name: (f"ramp {self.ramps[name][0]!r} .. {self.ramps[name][1]!r}" if name in self.ramps
+                            else repr(value)) for name, value in self.set.items()}
+            parts.append(("set (to be refused) " if self.refused else "set ")
+                         + ", ".join(f"{name} = {value}" for name, value in shown.items()))
         if self.fault is not None:
             parts.append(self.fault.describe())
-        return "; ".join(parts)
+        text = "; ".join(parts)
+        if self.every_s is not None:
+            text += f" every {self.every_s:g} s, {self.count} times"
+        return text
 
 
 @dataclass
@@ -272,6 +344,11 @@ class Scenario:
     description: str = ""
     config_patch: dict[str, Any] = field(default_factory=dict)
     randomised: bool = False  # some value was drawn with the seed
+    #: What must hold of the devices (and fields) as the cart's shutdown() left them.
+    after_shutdown: tuple[Expectation, ...] = ()
+    #: A row of the file's ``[table]`` (1-based) and its name; None for a file without one.
+    row: int | None = None
+    row_name: str = ""
     # Resolved while loading, used by the runner:
     cart_class: type | None = None
     run: Any = None  # ladder.session.CartRun
@@ -284,7 +361,15 @@ class Scenario:
 
     @property
     def expectations(self) -> list[Expectation]:
-        return [expectation for step in self.steps for expectation in step.expect]
+        """Every step's expectations, then the after-shutdown ones."""
+        return [expectation for step in self.steps for expectation in step.expect] + list(self.after_shutdown)
+
+    @property
+    def stem(self) -> str:
+        """The file's name without ``.scenario.toml``, and the row (``-row2``) of a table's row:
+        what a picture or a recording of the run is named by."""
+        base = Path(self.source).name.removesuffix(SCENARIO_SUFFIX).removesuffix(".toml")
+        return base if self.row is None else f"{base}-row{self.row}"
 
 
 def merge_config(config: Mapping[str, Any] | None, patch: Mapping[str, Any]) -> dict[str, Any]:
@@ -362,18 +447,7 @@ class _Reader:
                                 f"got {short_repr(dict(spec))}")
 
 
-def load_scenario(
-    path: str | Path,
-    *,
-    cart: str | type | None = None,
-    seed: int | None = None,
-) -> Scenario:
-    """Read and check the scenario at ``path``; ``cart`` runs another cart than the file names
-    (e.g. a deliberately broken one), ``seed`` overrides the file's seed.
-
-    Raises :class:`ScenarioError` naming the file, step and key of the first problem.
-    """
-    path = Path(path)
+def _read_file(path: Path) -> dict[str, Any]:
     try:
         size = path.stat().st_size
     except OSError:
@@ -381,13 +455,137 @@ def load_scenario(
     if size > MAX_SCENARIO_BYTES:
         raise ScenarioError(f"{path}: {size} bytes: a scenario file is at most {MAX_SCENARIO_BYTES} bytes")
     try:
-        raw = read_toml(str(path))
+        return read_toml(str(path))
     except LadderError as error:
         raise ScenarioError(str(error)) from None
+
+
+def load_scenario(
+    path: str | Path,
+    *,
+    cart: str | type | None = None,
+    seed: int | None = None,
+    row: int | None = None,
+) -> Scenario:
+    """Read and check the scenario at ``path``; ``cart`` runs another cart than the file names
+    (e.g. a deliberately broken one), ``seed`` overrides the file's seed, ``row`` picks a row
+    (1-based) of the file's ``[table]`` (a file with one needs it: :func:`load_scenarios` reads
+    every row).
+
+    Raises :class:`ScenarioError` naming the file, step and key of the first problem.
+    """
+    path = Path(path)
+    raw = _read_file(path)
     try:
-        return scenario_from_mapping(raw, path, cart=cart, seed=seed)
+        return scenario_from_mapping(raw, path, cart=cart, seed=seed, row=row)
     except RecursionError:
         raise ScenarioError(f"{path}: its tables nest too deep to be read") from None
+
+
+def load_scenarios(
+    path: str | Path,
+    *,
+    cart: str | type | None = None,
+    seed: int | None = None,
+) -> list[Scenario]:
+    """Every scenario a file holds: one per row of its ``[table]``, else the one. All are
+    checked before any is returned; the first problem raises :class:`ScenarioError`."""
+    path = Path(path)
+    raw = _read_file(path)
+    try:
+        rows = table_rows(raw, str(path))
+        if not rows:
+            return [scenario_from_mapping(raw, path, cart=cart, seed=seed)]
+        return [scenario_from_mapping(raw, path, cart=cart, seed=seed, row=number)
+                for number in range(1, len(rows) + 1)]
+    except RecursionError:
+        raise ScenarioError(f"{path}: its tables nest too deep to be read") from None
+
+
+def table_rows(raw: Mapping[str, Any], source: str) -> list[str]:
+    """The names of the rows of a scenario file's ``[table]`` (empty: it has none), checked.
+
+    ``[table]`` has ``columns`` (names, each used as ``${NAME}`` somewhere in the file),
+    ``rows`` (lists of values, one per column) and optionally ``names`` (one per row; by default
+    a row is named by its values, ``speed=0.5, fault_at_s=1``).
+    """
+    if "table" not in raw:
+        return []
+    probe = _Reader(source, random.Random(0))
+    table = probe.table(raw["table"], "table")
+    probe.only_keys(table, TABLE_KEYS, "table")
+    columns = table.get("columns")
+    if (not isinstance(columns, list) or not columns
+            or not all(isinstance(c, str) and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", c) for c in columns)):
+        raise probe.error("table.columns", f"expected a list of names (letters, digits, _), got {short_repr(columns)}")
+    if len(set(columns)) != len(columns):
+        raise probe.error("table.columns", f"a column is named twice in {short_repr(columns)}")
+    rows = table.get("rows")
+    if not isinstance(rows, list) or not rows:
+        raise probe.error("table.rows", f"expected a list of rows ([[...], [...]]), got {short_repr(rows)}")
+    if len(rows) > MAX_ROWS:
+        raise probe.error("table.rows", f"{len(rows)} rows: a table has at most {MAX_ROWS}")
+    for number, values in enumerate(rows, start=1):
+        if not isinstance(values, list) or len(values) != len(columns):
+            raise probe.error(f"table.rows[{number}]", f"expected {len(columns)} values ({', '.join(columns)}), "
+                                                       f"got {short_repr(values)}")
+        for column, value in zip(columns, values):
+            if not isinstance(value, (bool, int, float, str)):
+                raise probe.error(f"table.rows[{number}]", f"{column}: expected a number, text or boolean, "
+                                                           f"got {short_repr(value)}")
+    names = table.get("names")
+    if names is None:
+        names = [", ".join(f"{column}={_shown_plain(value)}" for column, value in zip(columns, values))
+                 for values in rows]
+    elif (not isinstance(names, list) or len(names) != len(rows)
+          or not all(isinstance(name, str) and name.strip() for name in names)):
+        raise probe.error("table.names", f"expected {len(rows)} non-empty names (one per row), got {short_repr(names)}")
+    if len(set(names)) != len(names):
+        raise probe.error("table.names" if "names" in table else "table.rows", "two rows have one name: "
+                                                                               f"{short_repr(names)}")
+    used = set()
+    _walk_placeholders({key: value for key, value in raw.items() if key != "table"}, used.add)
+    unused = [column for column in columns if column not in used]
+    if unused:
+        raise probe.error("table.columns", f"{', '.join(unused)} is used nowhere (write ${{{unused[0]}}} "
+                                           "where its value goes)")
+    return [name.strip() for name in names]
+
+
+def _shown_plain(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def _walk_placeholders(value: Any, found: Any) -> None:
+    if isinstance(value, str):
+        for match in _PLACEHOLDER.finditer(value):
+            found(match.group(1))
+    elif isinstance(value, Mapping):
+        for item in value.values():
+            _walk_placeholders(item, found)
+    elif isinstance(value, list):
+        for item in value:
+            _walk_placeholders(item, found)
+
+
+def _substitute(value: Any, values: Mapping[str, Any], reader: _Reader, where: str) -> Any:
+    """``value`` with each ``${COLUMN}`` replaced: a text that is one placeholder becomes the
+    row's value as it is (a number stays a number); one inside other text, the value as text."""
+    if isinstance(value, str):
+        for match in _PLACEHOLDER.finditer(value):
+            if match.group(1) not in values:
+                raise reader.error(where, f"{match.group(0)} names no column of [table] "
+                                          f"(columns: {', '.join(values)})")
+        whole = _PLACEHOLDER.fullmatch(value)
+        if whole is not None:
+            return values[whole.group(1)]
+        return _PLACEHOLDER.sub(lambda match: _shown_plain(values[match.group(1)]), value)
+    if isinstance(value, Mapping):
+        return {key: _substitute(item, values, reader, f"{where}.{key_text(key)}" if where else key_text(key))
+                for key, item in value.items()}
+    if isinstance(value, list):
+        return [_substitute(item, values, reader, f"{where}[{index}]") for index, item in enumerate(value, start=1)]
+    return value
 
 
 def scenario_from_mapping(
@@ -396,11 +594,32 @@ def scenario_from_mapping(
     *,
     cart: str | type | None = None,
     seed: int | None = None,
+    row: int | None = None,
 ) -> Scenario:
-    """A scenario from a parsed file (``path`` names it and anchors its relative paths)."""
+    """A scenario from a parsed file (``path`` names it and anchors its relative paths); ``row``
+    the row of its ``[table]`` to fill its placeholders with (1-based)."""
     source = str(path) if path is not None else "scenario"
     probe = _Reader(source, random.Random(0))
-    probe.only_keys(raw, ("scenario", "config", "step"), "")
+    probe.only_keys(raw, ("scenario", "config", "step", "table", "after_shutdown"), "")
+    row_names = table_rows(raw, source)
+    row_name = ""
+    head_name = raw.get("scenario", {}).get("name", "") if isinstance(raw.get("scenario"), Mapping) else ""
+    named_by_row = isinstance(head_name, str) and _PLACEHOLDER.search(head_name) is not None
+    if row_names:
+        if row is None:
+            raise probe.error("table", f"has {len(row_names)} rows: load_scenarios() reads every row, "
+                                       "load_scenario(path, row=N) one")
+        if isinstance(row, bool) or not isinstance(row, int) or not 1 <= row <= len(row_names):
+            raise probe.error("table", f"no row {row!r} (rows 1 to {len(row_names)})")
+        row_name = row_names[row - 1]
+        source = f"{source}: row {row} ({row_name})"
+        probe = _Reader(source, random.Random(0))
+        table = raw["table"]
+        values = dict(zip(table["columns"], table["rows"][row - 1]))
+        raw = {key: (_substitute(value, values, probe, key) if key != "table" else value)
+               for key, value in raw.items()}
+    elif row is not None:
+        raise probe.error("", f"row {row!r}: the file has no [table]")
     if "scenario" not in raw:
         raise probe.error("", "no [scenario] table (it needs at least name, cart and duration_s)")
     head = probe.table(raw["scenario"], "scenario")
@@ -416,6 +635,8 @@ def scenario_from_mapping(
     name = head.get("name", path.name.removesuffix(SCENARIO_SUFFIX) if path is not None else "scenario")
     if not isinstance(name, str) or not name.strip():
         raise reader.error("scenario.name", f"expected a non-empty string, got {short_repr(name)}")
+    if row_name and not named_by_row:
+        name = f"{name.strip()} [{row_name}]"
     if "duration_s" not in head:
         raise reader.error("scenario.duration_s", "missing: how long the run lasts, in seconds")
     duration_s = reader.number(head["duration_s"], "scenario.duration_s", positive=True,
@@ -458,11 +679,13 @@ def scenario_from_mapping(
     steps = [context.step(number, entry) for number, entry in enumerate(steps_raw, start=1)]
     for series in plot:
         context.check_series(series, "scenario.plot")
+    after_shutdown = context.after_shutdown(raw.get("after_shutdown", {}), "after_shutdown")
     return Scenario(
         path=path, name=name.strip(), cart_target=cart_target, config_path=run.config_path,
         duration_s=duration_s, seed=seed, steps=steps, plot=list(plot), sample_ms=sample_ms,
         description=description, config_patch=patch, randomised=reader.drew, cart_class=cart_class, run=run,
-        bench_settings=bench_settings, vocabulary=vocabulary,
+        bench_settings=bench_settings, vocabulary=vocabulary, after_shutdown=after_shutdown, row=row,
+        row_name=row_name,
     )
 
 
@@ -499,6 +722,10 @@ class _StepContext:
         self.duration_s = duration_s
 
     def check_series(self, series: str, where: str) -> str:
+        if series.startswith("loop:"):
+            loop, _, key = series[len("loop:"):].rpartition(".")
+            self.check_loop_key(loop, key, where)
+            return series
         if ":" in series:
             device, _, key = series.rpartition(".")
             try:
@@ -526,8 +753,24 @@ class _StepContext:
         name = table.get("name", "")
         if not isinstance(name, str):
             raise reader.error(f"{where}.name", f"expected a string, got {short_repr(name)}")
-        values = self.set_values(table.get("set", {}), f"{where}.set")
+        refused = table.get("refused", False)
+        if not isinstance(refused, bool):
+            raise reader.error(f"{where}.refused", f"expected true or false, got {short_repr(refused)}")
+        if refused and not table.get("set"):
+            raise reader.error(f"{where}.refused", "refused = true needs a set = { FIELD = VALUE } to be refused")
+        every_s, count = self.repetition(table, where, at_s)
+        if refused and every_s is not None:
+            raise reader.error(f"{where}.refused", "a refused write is one step: it cannot repeat (every_s)")
+        ramps: dict[str, tuple[Any, Any]] = {}
+        repeats: tuple[dict[str, Any], ...] = ()
+        if refused:
+            values = self.refused_values(table["set"], f"{where}.set")
+        else:
+            values, ramps, repeats = self.repeated_values(table.get("set", {}), f"{where}.set", count, every_s)
         fault = self.fault(table["fault"], f"{where}.fault", at_s) if "fault" in table else None
+        if fault is not None and every_s is not None:
+            raise reader.error(f"{where}.fault", "a repeating step (every_s) writes values only; give the fault "
+                                                 "a step of its own")
         raw_expect = table.get("expect", [])
         if isinstance(raw_expect, Mapping):
             raw_expect = [raw_expect]
@@ -540,7 +783,101 @@ class _StepContext:
         )
         if not values and fault is None and not expectations:
             raise reader.error(where, "does nothing: give set, fault or expect")
-        return Step(number, at_s, values, fault, expectations, name, drawn)
+        if every_s is not None and not values:
+            raise reader.error(f"{where}.every_s", "a repeating step repeats its writes: give set")
+        return Step(number, at_s, values, fault, expectations, name, drawn, every_s, repeats, ramps, refused)
+
+    def repetition(self, table: Mapping[str, Any], where: str, at_s: float) -> tuple[float | None, int]:
+        """``every_s`` with ``until_s`` (the last repeat at or before it) or ``count``: the period
+        and the number of repeats; (None, 1) for a step that runs once."""
+        reader = self.reader
+        if "every_s" not in table:
+            for key in ("until_s", "count"):
+                if key in table:
+                    raise reader.error(f"{where}.{key}", "belongs to a repeating step: give every_s too")
+            return None, 1
+        every_s = reader.number(table["every_s"], f"{where}.every_s", minimum=MIN_EVERY_S, maximum=MAX_DURATION_S)
+        given = [key for key in ("until_s", "count") if key in table]
+        if len(given) != 1:
+            raise reader.error(f"{where}.every_s", "say how long it repeats: until_s (seconds after the loops "
+                                                   "started) or count (how many times), one of them"
+                                                   + (f"; got {', '.join(given)}" if given else ""))
+        if given == ["count"]:
+            count = table["count"]
+            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                raise reader.error(f"{where}.count", f"expected a whole number >= 1, got {short_repr(count)}")
+        else:
+            until_s = reader.number(table["until_s"], f"{where}.until_s", maximum=MAX_DURATION_S)
+            if until_s < at_s:
+                raise reader.error(f"{where}.until_s", f"{until_s:g} s is before the step's at_s ({at_s:g} s)")
+            count = int(math.floor((until_s - at_s) / every_s + 1e-9)) + 1
+        if count > MAX_REPEATS:
+            raise reader.error(f"{where}.{given[0]}", f"{count} repeats: a step repeats at most {MAX_REPEATS} times")
+        last = at_s + (count - 1) * every_s
+        if last >= self.duration_s:
+            raise reader.error(f"{where}.{given[0]}", f"the last repeat is at {last:g} s, not before the run's end "
+                                                      f"(duration_s {self.duration_s:g}): it would not run")
+        return every_s, count
+
+    def upper_fields(self) -> dict[str, Any]:
+        return {name: f for name, f in self.fields.items() if f.kind is FieldKind.UPPER_IO}
+
+    def upper_field(self, name: str, where: str) -> Any:
+        upper = self.upper_fields()
+        if name not in upper:
+            raise self.reader.error(f"{where}.{key_text(name)}", f"not an upper_io field of {self.cart_name} "
+                                                                 f"(upper_io: {', '.join(upper) or 'none'})")
+        return upper[name]
+
+    def refused_values(self, raw: Any, where: str) -> dict[str, Any]:
+        """Values to be refused at run time: the fields must be upper_io; the values are the test."""
+        table = self.reader.table(raw, where)
+        for name in table:
+            self.upper_field(name, where)
+        return table
+
+    def repeated_values(self, raw: Any, where: str, count: int, every_s: float | None
+                        ) -> tuple[dict[str, Any], dict[str, tuple[Any, Any]], tuple[dict[str, Any], ...]]:
+        """The first repeat's values, the ramps (``{ ramp = [first, last] }``, linear over the
+        repeats) and every repeat's values, each checked with its field's rules."""
+        reader = self.reader
+        table = reader.table(raw, where)
+        ramps: dict[str, tuple[Any, Any]] = {}
+        constant: dict[str, Any] = {}
+        for name, value in table.items():
+            field_ = self.upper_field(name, where)
+            key = f"{where}.{key_text(name)}"
+            if isinstance(value, Mapping):
+                reader.only_keys(value, ("ramp",), key)
+                ends = value.get("ramp")
+                if (not isinstance(ends, list) or len(ends) != 2
+                        or not all(_is_number(end) and math.isfinite(end) for end in ends)):
+                    raise reader.error(f"{key}.ramp", f"expected [first, last] (numbers), got {short_repr(ends)}")
+                if every_s is None:
+                    raise reader.error(f"{key}.ramp", "a ramp needs a repeating step (every_s with until_s or count)")
+                ramps[name] = (ends[0], ends[1])
+                continue
+            try:
+                constant[name] = field_.coerce(value, parse_text=False)
+            except FieldValueError as error:
+                raise reader.error(key, error.problem) from None
+        repeats = []
+        for index in range(count if every_s is not None else 0):
+            values = dict(constant)
+            for name, (first, last) in ramps.items():
+                value = first if count == 1 else first + (last - first) * index / (count - 1)
+                if isinstance(self.fields[name].default, int) and not isinstance(self.fields[name].default, bool):
+                    value = round(value)
+                else:
+                    value = round(float(value), 9)
+                try:
+                    values[name] = self.fields[name].coerce(value, parse_text=False)
+                except FieldValueError as error:
+                    raise reader.error(f"{where}.{key_text(name)}.ramp", f"repeat {index + 1} of {count} "
+                                                                        f"({value!r}): {error.problem}") from None
+            repeats.append({name: values[name] for name in table})
+        first_values = repeats[0] if repeats else constant
+        return dict(first_values), ramps, tuple(repeats)
 
     def set_values(self, raw: Any, where: str) -> dict[str, Any]:
         table = self.reader.table(raw, where)
@@ -559,6 +896,8 @@ class _StepContext:
     def fault(self, raw: Any, where: str, at_s: float) -> Fault:
         reader = self.reader
         table = reader.table(raw, where)
+        if "loop" in table:
+            return self.loop_fault(table, where, at_s)
         for key in ("simulator", "kind"):
             if key not in table:
                 raise reader.error(f"{where}.{key}", "missing")
@@ -584,6 +923,138 @@ class _StepContext:
                                                      f"end (duration_s {self.duration_s:g}): its end would not run")
         return Fault(table["simulator"], call.device, call.kind, call.arguments, for_s, call.ends)
 
+    def loop_fault(self, table: Mapping[str, Any], where: str, at_s: float) -> Fault:
+        """``{ loop = NAME, kind = "raise", count = N | for_s = S, message = TEXT }``: the loop's
+        ticks raise in place of operation() (``host.inject_loop_fault``)."""
+        reader = self.reader
+        reader.only_keys(table, LOOP_FAULT_KEYS, where)
+        loop = table["loop"]
+        if not isinstance(loop, str) or loop not in self.loops:
+            raise reader.error(f"{where}.loop", f"{short_repr(loop)} is no loop of {self.cart_name} "
+                                                f"(loops: {', '.join(self.loops)})")
+        kind = table.get("kind")
+        if kind != "raise":
+            raise reader.error(f"{where}.kind", f"a loop fault's kind is \"raise\" (its ticks raise in place of "
+                                                f"operation()), got {short_repr(kind)}")
+        if "count" in table and "for_s" in table:
+            raise reader.error(where, "give count (ticks that raise) or for_s (seconds of raising), not both")
+        count = None
+        for_s = None
+        if "for_s" in table:
+            for_s = reader.number(table["for_s"], f"{where}.for_s", positive=True, drawable=True,
+                                  maximum=MAX_DURATION_S)
+            if at_s + for_s >= self.duration_s:
+                raise reader.error(f"{where}.for_s", f"the fault ends at {at_s + for_s:g} s, not before the run's "
+                                                     f"end (duration_s {self.duration_s:g})")
+        else:
+            count = table.get("count", 1)
+            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                raise reader.error(f"{where}.count", f"expected a whole number >= 1, got {short_repr(count)}")
+        message = table.get("message", f"injected fault in loop {loop} (scenario)")
+        if not isinstance(message, str) or not message:
+            raise reader.error(f"{where}.message", f"expected a non-empty string, got {short_repr(message)}")
+        return Fault("", f"loop:{loop}", "raise", {}, for_s, None, loop=loop, count=count, message=message)
+
+    def check_loop_key(self, loop: Any, key: Any, where: str) -> None:
+        if not isinstance(loop, str) or loop not in self.loops:
+            raise self.reader.error(f"{where}.loop" if not where.endswith("plot") else where,
+                                    f"{short_repr(loop)} is no loop of {self.cart_name} (loops: {', '.join(self.loops)})")
+        if key not in LOOP_SERIES_KEYS:
+            raise self.reader.error(f"{where}.key" if not where.endswith("plot") else where,
+                                    f"a loop's timeline has no key {short_repr(key)} (keys: {', '.join(LOOP_SERIES_KEYS)})")
+
+    def condition(self, raw: Any, where: str) -> Condition:
+        """A ``when`` table: a field, device (with key) or loop (with key) and comparisons, or a
+        toast (a regular expression, with an optional level)."""
+        reader = self.reader
+        table = reader.table(raw, where)
+        subjects = [key for key in ("field", "device", "loop", "toast") if key in table]
+        if len(subjects) != 1:
+            raise reader.error(where, "name exactly one of field, device (with key), loop (with key), toast; got "
+                                      + (", ".join(subjects) or "none"))
+        subject = subjects[0]
+        if subject == "toast":
+            reader.only_keys(table, ("toast", "level"), where)
+            return Condition("toast", self.pattern(table["toast"], f"{where}.toast"),
+                             level=self.level(table.get("level"), where))
+        allowed = (subject, *(("key",) if subject != "field" else ()), *COMPARISONS, "tolerance")
+        reader.only_keys(table, allowed, where)
+        return Condition("value", self.value_series(subject, table, where), self.comparisons(table, where))
+
+    def pattern(self, pattern: Any, where: str) -> str:
+        if not isinstance(pattern, str):
+            raise self.reader.error(where, f"expected a regular expression, got {short_repr(pattern)}")
+        try:
+            re.compile(pattern)
+        except re.error as error:
+            raise self.reader.error(where, f"not a regular expression: {error}") from None
+        return pattern
+
+    def level(self, level: Any, where: str) -> str | None:
+        if level is not None and level not in ("debug", "info", "warning", "error"):
+            raise self.reader.error(f"{where}.level", f"expected debug, info, warning or error, got {short_repr(level)}")
+        return level
+
+    def value_series(self, subject: str, table: Mapping[str, Any], where: str) -> str:
+        """The timeline series a field, device or loop expectation reads."""
+        reader = self.reader
+        if subject == "field":
+            name = table["field"]
+            if not isinstance(name, str) or name not in self.fields:
+                raise reader.error(f"{where}.field", f"{short_repr(name)} is no field of {self.cart_name} "
+                                                     f"(fields: {', '.join(self.fields)})")
+            return name
+        if "key" not in table:
+            raise reader.error(f"{where}.key", "missing: which of the device's values" if subject == "device"
+                               else f"missing: which of the loop's values ({', '.join(LOOP_SERIES_KEYS)})")
+        if subject == "loop":
+            self.check_loop_key(table["loop"], table["key"], where)
+            return f"loop:{table['loop']}.{table['key']}"
+        try:
+            device, key = self.vocabulary.check_key(table["device"], table["key"], f"{reader.source}: {where}")
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+        return f"{device}.{key}"
+
+    def after_shutdown(self, raw: Any, where: str) -> tuple[Expectation, ...]:
+        """``[after_shutdown]``: ``drives_safe`` (default true: every simulated drive disabled and
+        commanded to zero, as the bench knows its drives) and ``expect``, what else must hold of
+        the devices and fields as ``shutdown()`` left them."""
+        reader = self.reader
+        table = reader.table(raw, where)
+        reader.only_keys(table, AFTER_SHUTDOWN_KEYS, where)
+        drives_safe = table.get("drives_safe", True)
+        if not isinstance(drives_safe, bool):
+            raise reader.error(f"{where}.drives_safe", f"expected true or false, got {short_repr(drives_safe)}")
+        expectations: list[Expectation] = []
+        if drives_safe:
+            checks = getattr(self.vocabulary, "after_shutdown_checks", None)
+            for device, key, operator, operand in (checks() if checks is not None else []):
+                expectations.append(Expectation(0, len(expectations) + 1, "device", f"{device}.{key}",
+                                                "after_shutdown", (Comparison(operator, operand),)))
+        raw_expect = table.get("expect", [])
+        if isinstance(raw_expect, Mapping):
+            raw_expect = [raw_expect]
+        if not isinstance(raw_expect, list):
+            raise reader.error(f"{where}.expect", f"expected a table or a list of tables, got {short_repr(raw_expect)}")
+        many = len(raw_expect) > 1
+        for index, item in enumerate(raw_expect, start=1):
+            at = f"{where}.expect" + (f"[{index}]" if many else "")
+            entry = reader.table(item, at)
+            subjects = [key for key in ("field", "device") if key in entry]
+            if len(subjects) != 1:
+                raise reader.error(at, "name exactly one of field, device (with key); got "
+                                       + (", ".join(subjects) or "none"))
+            reader.only_keys(entry, (subjects[0], *(("key",) if subjects[0] == "device" else ()), *COMPARISONS,
+                                     "tolerance", "name"), at)
+            label = entry.get("name", "")
+            if not isinstance(label, str):
+                raise reader.error(f"{at}.name", f"expected a string, got {short_repr(label)}")
+            expectations.append(Expectation(0, len(expectations) + 1, subjects[0],
+                                            self.value_series(subjects[0], entry, at), "after_shutdown",
+                                            self.comparisons(entry, at), label=label))
+        return tuple(expectations)
+
     def expectation(self, step: int, number: int, raw: Any, where: str, at_s: float) -> Expectation:
         reader = self.reader
         table = reader.table(raw, where)
@@ -595,13 +1066,14 @@ class _StepContext:
         label = table.get("name", "")
         if not isinstance(label, str):
             raise reader.error(f"{where}.name", f"expected a string, got {short_repr(label)}")
-        if subject == "loop":
+        if subject == "loop" and "key" not in table:
             return self.loop_expectation(step, number, table, where, label)
         allowed = {
-            "field": ("field", *COMPARISONS, "tolerance", *TIMING_KEYS, "name"),
-            "device": ("device", "key", *COMPARISONS, "tolerance", *TIMING_KEYS, "name"),
-            "toast": ("toast", "level", "within_s", "after_s", "name"),
-            "no_toast": ("no_toast", "level", "throughout_s", "until_s", "after_s", "name"),
+            "field": ("field", *COMPARISONS, "tolerance", *TIMING_KEYS, "name", "when"),
+            "device": ("device", "key", *COMPARISONS, "tolerance", *TIMING_KEYS, "name", "when"),
+            "loop": ("loop", "key", *COMPARISONS, "tolerance", *TIMING_KEYS, "name", "when"),
+            "toast": ("toast", "level", "within_s", "after_s", "name", "when"),
+            "no_toast": ("no_toast", "level", "throughout_s", "until_s", "after_s", "name", "when"),
         }[subject]
         reader.only_keys(table, allowed, where)
         after_s = reader.number(table.get("after_s", 0.0), f"{where}.after_s", maximum=MAX_DURATION_S)
@@ -613,7 +1085,7 @@ class _StepContext:
             key = timings[0]
             if key == "until_s":
                 until_s = reader.number(table[key], f"{where}.until_s", maximum=MAX_DURATION_S)
-                if until_s < at_s + after_s:
+                if until_s < at_s + after_s and "when" not in table:
                     raise reader.error(f"{where}.until_s", f"{until_s:g} s is before the window starts "
                                                            f"({at_s + after_s:g} s)")
             else:
@@ -637,25 +1109,13 @@ class _StepContext:
             if not timings:
                 raise reader.error(where, "say when: within_s (holds at some time in the window), throughout_s "
                                           "(holds all through it) or until_s (all through, to that time)")
-            if subject == "field":
-                name = table["field"]
-                if not isinstance(name, str) or name not in self.fields:
-                    raise reader.error(f"{where}.field", f"{short_repr(name)} is no field of {self.cart_name} "
-                                                         f"(fields: {', '.join(self.fields)})")
-                series = name
-            else:
-                if "key" not in table:
-                    raise reader.error(f"{where}.key", "missing: which of the device's values")
-                try:
-                    device, key = self.vocabulary.check_key(table["device"], table["key"], f"{reader.source}: {where}")
-                except ValueError as error:
-                    raise ScenarioError(str(error)) from None
-                series = f"{device}.{key}"
+            series = self.value_series(subject, table, where)
             comparisons = self.comparisons(table, where)
+        when = self.condition(table["when"], f"{where}.when") if "when" in table else None
         expectation = Expectation(step, number, subject, series, mode, comparisons, after_s, span_s, until_s, level,
-                                  label=label)
+                                  label=label, when=when)
         _, end = expectation.window(at_s, self.duration_s)
-        if end > self.duration_s + 1e-9:
+        if end > self.duration_s + 1e-9 and when is None:
             raise reader.error(where, f"its window ends at {end:g} s, after the run's end (duration_s "
                                       f"{self.duration_s:g}): the evidence would not be whole")
         return expectation

@@ -1,7 +1,7 @@
 """A pytest plugin (entry point ``pytest11``): every ``*.scenario.toml`` file is a test item.
 
 ``pytest carts/scenarios`` (or a plugin author's own folder) runs each scenario as a test named
-by the scenario's name; a failed one lists its failed expectations (step, expectation, the value
+by the scenario's name (a file with a ``[table]``: one test per row, ``NAME[ROW NAME]``); a failed one lists its failed expectations (step, expectation, the value
 seen and when). Each item gets a timeout of its ``duration_s`` plus a margin for starting and
 stopping. Options: ``--scenario-plot DIR`` writes each run's timeline picture there,
 ``--scenario-seed N`` replays every scenario with seed N.
@@ -16,7 +16,7 @@ import pytest
 
 from ladder.configfile import read_toml
 from ladder.errors import LadderError
-from ladder.scenario.model import MAX_DURATION_S, SCENARIO_SUFFIX
+from ladder.scenario.model import MAX_DURATION_S, SCENARIO_SUFFIX, table_rows
 from ladder.scenario.results import ScenarioResult
 from ladder.scenario.runner import RUN_MARGIN_S, run_scenario
 
@@ -44,13 +44,19 @@ class ScenarioFailed(Exception):
 
 
 class ScenarioFile(pytest.File):
-    """One scenario file: one item, named by the scenario's name."""
+    """One scenario file: one item named by the scenario's name, or one per row of its table."""
 
     def collect(self) -> Any:
         name = self.path.name.removesuffix(SCENARIO_SUFFIX)
         duration_s = 0.0
+        rows: list[str] = []
         try:
-            head = read_toml(str(self.path)).get("scenario", {})
+            raw = read_toml(str(self.path))
+            try:
+                rows = table_rows(raw, str(self.path))
+            except LadderError:
+                rows = []  # a bad table: the one item fails when it runs, saying what is wrong
+            head = raw.get("scenario", {})
             if isinstance(head, dict):
                 name = head.get("name", name) if isinstance(head.get("name"), str) and head["name"].strip() else name
                 duration = head.get("duration_s")
@@ -59,15 +65,23 @@ class ScenarioFile(pytest.File):
                     duration_s = float(duration)
         except (LadderError, RecursionError, ValueError, OSError):
             pass  # a bad file: its item fails when it runs, with the file named in the message
-        item = ScenarioItem.from_parent(self, name=name)
-        item.add_marker(pytest.mark.timeout(duration_s + RUN_MARGIN_S))
-        yield item
+        if not rows:
+            item = ScenarioItem.from_parent(self, name=name)
+            item.add_marker(pytest.mark.timeout(duration_s + RUN_MARGIN_S))
+            yield item
+            return
+        for number, row_name in enumerate(rows, start=1):
+            item = ScenarioItem.from_parent(self, name=f"{name}[{row_name}]")
+            item.row = number
+            item.add_marker(pytest.mark.timeout(duration_s + RUN_MARGIN_S))
+            yield item
 
 
 class ScenarioItem(pytest.Item):
     """Runs the scenario file with :func:`run_scenario`."""
 
     result: ScenarioResult | None = None
+    row: int | None = None  # the row of the file's [table] this item runs
 
     def runtest(self) -> None:
         options = self.config.option
@@ -75,8 +89,9 @@ class ScenarioItem(pytest.Item):
         plot = None
         if plot_dir:
             Path(plot_dir).mkdir(parents=True, exist_ok=True)
-            plot = Path(plot_dir) / (self.path.name.removesuffix(SCENARIO_SUFFIX) + ".png")
-        self.result = run_scenario(self.path, seed=getattr(options, "scenario_seed", None), plot=plot)
+            row = "" if self.row is None else f"-row{self.row}"
+            plot = Path(plot_dir) / (self.path.name.removesuffix(SCENARIO_SUFFIX) + row + ".png")
+        self.result = run_scenario(self.path, seed=getattr(options, "scenario_seed", None), plot=plot, row=self.row)
         self.add_report_section("call", "scenario", self.result.report())
         if not self.result.passed:
             raise ScenarioFailed(self.result)

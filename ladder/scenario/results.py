@@ -12,6 +12,15 @@ from ladder.scenario.model import Scenario, Step
 from ladder.scenario.timeline import Timeline
 
 
+def failed_places(numbers: list[int]) -> str:
+    """``step 2, 4`` and ``after shutdown`` (step 0) for a verdict line."""
+    steps = [str(number) for number in numbers if number]
+    parts = [f"step {', '.join(steps)}"] if steps else []
+    if 0 in numbers:
+        parts.append("after shutdown")
+    return "; ".join(parts)
+
+
 @dataclass
 class StepReport:
     """What one step did: when it ran, what it did, what went wrong."""
@@ -86,6 +95,9 @@ class ScenarioResult:
             lines.append("  " + report.describe().replace("\n", "\n  "))
             for result in by_step.get(report.step.number, []):
                 lines.append("  " + result.describe())
+        if by_step.get(0):
+            lines.append("  after shutdown(): the devices and fields as the cart's shutdown() left them")
+            lines += ["  " + result.describe() for result in by_step[0]]
         if self.error is not None:
             lines.append(f"  ERROR {self.error}")
         if self.interrupted:
@@ -94,7 +106,7 @@ class ScenarioResult:
             lines.append(f"  NOT RUN: step {', '.join(str(report.step.number) for report in self.not_run)}")
         verdict = "PASS" if self.passed else ("FAIL (interrupted)" if self.interrupted else "FAIL")
         counts = f"{sum(r.passed for r in self.expectations)}/{len(self.expectations)} expectations held"
-        failed = f", failed at step {', '.join(map(str, self.failed_steps))}" if self.failed_steps else ""
+        failed = f", failed at {failed_places(self.failed_steps)}" if self.failed_steps else ""
         lines.append(f"{verdict} {scenario.name} ({counts}{failed}; seed {scenario.seed}; {self.wall_s:.1f} s)")
         return lines
 
@@ -111,7 +123,7 @@ class ScenarioResult:
         if path.suffix.lower() != ".png":
             path.mkdir(parents=True, exist_ok=True)
             path = path / (Path(scenario.source).name.removesuffix(".toml").removesuffix(".scenario") + ".png")
-        verdict = "PASS" if self.passed else f"FAIL at step {', '.join(map(str, self.failed_steps))}"
+        verdict = "PASS" if self.passed else f"FAIL at {failed_places(self.failed_steps)}"
         held = sum(item.passed for item in self.expectations)
         self.plot_path = draw_timeline(
             self.timeline, path, chosen_series(scenario),

@@ -4,8 +4,11 @@ steps on the host's clock, a timeline recorded throughout, then every expectatio
 A run always lasts ``duration_s`` from the moment the loops started, whatever happens, so the
 evidence is whole; expectations are judged after it. Steps run on a thread of their own at their
 times (seconds after the loops started, on ``time.monotonic()``); a fault with ``for_s`` has its
-end injected then. What goes wrong running a step (a fault the simulator could not carry out) is
-that step's failure; a cart whose ``init()`` fails, or simulators that cannot start, fail the run.
+end injected then; a repeating step runs at each of its times; a loop fault goes to
+``host.inject_loop_fault``. What goes wrong running a step (a fault the simulator could not carry
+out, a write meant to be refused that was taken) is that step's failure; a cart whose ``init()``
+fails, or simulators that cannot start, fail the run. The simulators outlive the cart's
+``shutdown()``: the devices are read once it returned, for the after-shutdown expectations.
 """
 
 from __future__ import annotations
@@ -16,19 +19,22 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ladder.errors import CartInitError, LadderError
+from ladder.errors import CartInitError, FieldValueError, LadderError
 from ladder.fields import fields_of
 from ladder.host import CartHost
 from ladder.scenario.expectations import judge
-from ladder.scenario.model import Scenario, Step, load_scenario
+from ladder.scenario.model import Scenario, Step, load_scenario, load_scenarios
 from ladder.scenario.results import ScenarioResult, StepReport
-from ladder.scenario.timeline import Timeline, TimelineEvent, TimelineSampler
+from ladder.scenario.timeline import Timeline, TimelineEvent, TimelineSampler, plain_value
 from ladder.session import bench_config, start_bench_peers, toast_simulator_death
 
 logger = logging.getLogger("ladder.scenario")
 
 #: How long after ``duration_s`` a run may take to start and stop (simulators, init(), stop).
 RUN_MARGIN_S = 60.0
+#: How long after ``shutdown()`` returned the devices may take to show what it commanded.
+AFTER_SHUTDOWN_SETTLE_S = 0.25
+AFTER_SHUTDOWN_POLL_S = 0.01
 
 
 class _StepRunner:
@@ -43,22 +49,23 @@ class _StepRunner:
         self.reports = reports
         self.stop_event = threading.Event()
         self.fields = {f.name: f for f in fields_of(host.cart_class)}
-        actions: list[tuple[float, int, int, Step, str]] = []
+        actions: list[tuple[float, int, int, int, Step, str]] = []
         for order, step in enumerate(scenario.steps):
-            actions.append((step.at_s, 0, order, step, "step"))
+            for repeat, at_s in enumerate(step.repeat_times()):
+                actions.append((at_s, 0, order, repeat, step, "step"))
             if step.fault is not None and step.fault.for_s is not None:
-                actions.append((step.at_s + step.fault.for_s, 1, order, step, "end"))
-        self.actions = sorted(actions, key=lambda action: action[:3])
+                actions.append((step.at_s + step.fault.for_s, 1, order, 0, step, "end"))
+        self.actions = sorted(actions, key=lambda action: action[:4])
         self.thread = threading.Thread(target=self._run, name="scenario-steps", daemon=True)
 
     def _run(self) -> None:
         origin = self.timeline.origin
-        for at_s, _, _, step, what in self.actions:
+        for at_s, _, _, repeat, step, what in self.actions:
             if self.stop_event.wait(max(0.0, origin + at_s - time.monotonic())):
                 return
             try:
                 if what == "step":
-                    self._do_step(step)
+                    self._do_step(step, repeat)
                 else:
                     self._end_fault(step)
             except Exception as error:  # noqa: BLE001 - the step's failure, the run goes on
@@ -69,31 +76,71 @@ class _StepRunner:
                 self.timeline.add_event(TimelineEvent(now, step.number, "error", message))
                 logger.error("scenario %s: step %d: %s", self.scenario.name, step.number, message)
 
-    def _do_step(self, step: Step) -> None:
+    def _do_step(self, step: Step, repeat: int = 0) -> None:
         timeline = self.timeline
         now = timeline.since_origin(time.monotonic())
-        # A step that only expects is anchored at its own time; one that acts, when it acted.
-        anchor = now if step.set or step.fault is not None else step.at_s
-        timeline.step_times[step.number] = anchor
-        self.reports[step.number].ran_at_s = anchor
-        if step.set:
-            values = {name: self.fields[name].coerce(value, parse_text=False) for name, value in step.set.items()}
+        if repeat == 0:
+            # A step that only expects is anchored at its own time; one that acts, when it acted.
+            # A repeating step's expectations are anchored at its first repeat.
+            anchor = now if step.set or step.fault is not None else step.at_s
+            timeline.step_times[step.number] = anchor
+            self.reports[step.number].ran_at_s = anchor
+        if step.refused:
+            self._write_refused(step)
+        elif step.set:
+            values = {name: self.fields[name].coerce(value, parse_text=False)
+                      for name, value in step.values(repeat).items()}
             for name, value in values.items():
                 setattr(self.host.cart, name, value)
+            text = ", ".join(f"{name} = {value!r}" for name, value in values.items())
+            if step.every_s is not None:
+                text += f" (repeat {repeat + 1} of {step.count})"
             timeline.add_event(TimelineEvent(timeline.since_origin(time.monotonic()), step.number, "set",
-                                             ", ".join(f"{name} = {value!r}" for name, value in values.items()),
-                                             {"values": values}))
+                                             text, {"values": values, "repeat": repeat}))
         fault = step.fault
-        if fault is not None:
+        if fault is not None and fault.loop is not None:
+            self.host.inject_loop_fault(fault.loop, count=fault.count, for_s=fault.for_s, message=fault.message)
+            timeline.add_event(TimelineEvent(timeline.since_origin(time.monotonic()), step.number, "fault",
+                                             fault.describe(), {"device": fault.device, "fault": fault.kind,
+                                                                "ends": "raise_end" if fault.for_s else None,
+                                                                "arguments": {}}))
+        elif fault is not None:
             applied = self.peers.inject(fault.simulator, fault.device.partition(":")[2], fault.kind,
                                         **fault.arguments)
             timeline.add_event(TimelineEvent(timeline.since_origin(applied), step.number, "fault", fault.describe(),
                                              {"device": fault.device, "fault": fault.kind, "ends": fault.ends,
                                               "arguments": fault.arguments}))
 
+    def _write_refused(self, step: Step) -> None:
+        """Write each value as an operator would; every one must be refused, its field unchanged."""
+        timeline = self.timeline
+        cart = self.host.cart
+        for name, value in step.set.items():
+            before = getattr(cart, name)
+            try:
+                accepted = self.fields[name].coerce(value, parse_text=False)
+            except FieldValueError as error:
+                after = getattr(cart, name)
+                timeline.add_event(TimelineEvent(timeline.since_origin(time.monotonic()), step.number, "refused",
+                                                 f"{name} = {value!r} refused: {error.problem}",
+                                                 {"field": name, "value": value, "problem": error.problem}))
+                if after != before:
+                    raise LadderError(f"{name} changed from {before!r} to {after!r} although the write of "
+                                      f"{value!r} was refused") from None
+                continue
+            setattr(cart, name, accepted)
+            raise LadderError(f"the write {name} = {value!r} was to be refused and was taken "
+                              f"({name} is now {accepted!r})")
+
     def _end_fault(self, step: Step) -> None:
         fault = step.fault
-        assert fault is not None and fault.ends is not None
+        assert fault is not None
+        if fault.loop is not None:  # the host ends it on its own clock; the timeline shows the span
+            self.timeline.add_event(TimelineEvent(self.timeline.since_origin(time.monotonic()), step.number,
+                                                  "fault_end", f"fault loop {fault.loop} raise ends",
+                                                  {"device": fault.device, "fault": "raise_end"}))
+            return
+        assert fault.ends is not None
         applied = self.peers.inject(fault.simulator, fault.device.partition(":")[2], fault.ends)
         self.timeline.add_event(TimelineEvent(self.timeline.since_origin(applied), step.number, "fault_end",
                                               f"fault {fault.device} {fault.ends} (end of step {step.number}'s "
@@ -108,6 +155,7 @@ def run_scenario(
     plot: str | Path | None = None,
     record: Any = None,
     stop: threading.Event | None = None,
+    row: int | None = None,
 ) -> ScenarioResult:
     """Run a scenario (a file, or one :func:`~ladder.scenario.load_scenario` read) to its end
     and judge it; ``cart`` runs another cart than the file names, ``seed`` replays a seed,
@@ -117,19 +165,34 @@ def run_scenario(
     ``stop``, once set, ends the run early (as ``ladder run`` stops: the stop budget, shutdown()):
     the result is judged on what ran, marked ``interrupted``, and does not pass.
 
+    ``row`` runs that row of a file with a ``[table]`` (:func:`run_scenarios` runs them all).
+
     A bad scenario file raises :class:`~ladder.scenario.ScenarioError`; everything that goes
     wrong while it runs is in the result (``passed``, ``failures``, ``error``).
     """
     if not isinstance(scenario, Scenario):
-        scenario = load_scenario(scenario, cart=cart, seed=seed)
+        scenario = load_scenario(scenario, cart=cart, seed=seed, row=row)
     elif cart is not None or seed is not None:
         if scenario.path is None:
             raise LadderError("cart= and seed= need a scenario read from a file (load_scenario(path, ...))")
-        scenario = load_scenario(scenario.path, cart=cart, seed=seed)
+        scenario = load_scenario(scenario.path, cart=cart, seed=seed, row=scenario.row)
     result = _run(scenario, record, stop or threading.Event())
     if plot is not None:
         result.write_plot(plot)
     return result
+
+
+def run_scenarios(
+    path: str | Path,
+    *,
+    cart: str | type | None = None,
+    seed: int | None = None,
+    stop: threading.Event | None = None,
+) -> list[ScenarioResult]:
+    """Run every scenario of a file, one per row of its ``[table]`` (or the one), each judged on
+    its own; all are checked before the first runs."""
+    stop = stop or threading.Event()
+    return [run_scenario(scenario, stop=stop) for scenario in load_scenarios(path, cart=cart, seed=seed)]
 
 
 def _start_recording(record: Any, scenario: Scenario, host: CartHost, timeline: Timeline) -> Any:
@@ -186,6 +249,7 @@ def _run(scenario: Scenario, record: Any, stop: threading.Event) -> ScenarioResu
             host.stop()
             if host.stop_faults and result.error is None:
                 result.error = "the stop was not clean: " + "; ".join(host.stop_faults)
+            _look_after_shutdown(scenario, host, peers, timeline)
         if recording is not None:
             result.recording = recording.stop()
         if peers.failure is not None and result.error is None:
@@ -196,15 +260,53 @@ def _run(scenario: Scenario, record: Any, stop: threading.Event) -> ScenarioResu
     return result
 
 
+def _look_after_shutdown(scenario: Scenario, host: CartHost, peers: Any, timeline: Timeline) -> None:
+    """The devices and the fields as ``shutdown()`` left them (the simulators still run): read
+    until every after-shutdown expectation holds, at most ``AFTER_SHUTDOWN_SETTLE_S`` (the last
+    commands ``shutdown()`` sent take a moment to reach a simulator behind a pty or in another
+    process); the last reading is judged."""
+    if host.cart is None:
+        timeline.after_shutdown_error = "the cart was never built"
+        return
+    deadline = time.monotonic() + AFTER_SHUTDOWN_SETTLE_S
+    while True:
+        values: dict[str, Any] = {}
+        try:
+            for device, state in peers.observe(fresh=True).items():
+                for key, value in state.items():
+                    values[f"{device}.{key}"] = plain_value(value)
+        except Exception as error:  # noqa: BLE001 - the expectations on it fail, saying why
+            timeline.after_shutdown_error = (f"the devices could not be read after shutdown(): "
+                                             f"{type(error).__name__}: {error}")
+        for field in fields_of(host.cart_class):
+            values[field.name] = plain_value(getattr(host.cart, field.name))
+        timeline.after_shutdown = values
+        settled = all(expectation.series in values
+                      and all(c.holds(values[expectation.series]) for c in expectation.comparisons)
+                      for expectation in scenario.after_shutdown)
+        if settled or timeline.after_shutdown_error is not None or time.monotonic() >= deadline:
+            return
+        time.sleep(AFTER_SHUTDOWN_POLL_S)  # polling a simulator: there is no event to wait on
+
+
 def _run_started(scenario: Scenario, host: CartHost, peers: Any, timeline: Timeline,
                  reports: dict[int, StepReport], stop: threading.Event, recording: Any = None) -> bool:
     """With the loops running: sample, run the steps, wait out ``duration_s`` (or until ``stop``),
     keep the statistics. True when ``stop`` ended it early."""
     names = [f.name for f in fields_of(host.cart_class)]
     cart = host.cart
+    runners = host.runners
 
     def read_fields() -> dict[str, Any]:
-        return {name: getattr(cart, name) for name in names}
+        values = {name: getattr(cart, name) for name in names}
+        for runner in runners:
+            stats = runner.stats
+            values.update({f"loop:{runner.name}.state": runner.state.value,
+                           f"loop:{runner.name}.iteration": runner.iteration,
+                           f"loop:{runner.name}.ticks": stats.ticks,
+                           f"loop:{runner.name}.restarts": stats.restarts,
+                           f"loop:{runner.name}.errors": stats.errors})
+        return values
 
     def take_device_samples() -> list[tuple[float, dict[str, dict[str, Any]]]]:
         samples = peers.take_samples()

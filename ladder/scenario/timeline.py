@@ -8,7 +8,11 @@ is system-wide on Linux, so samples a simulator's process takes compare with the
   (``can:left.commanded_velocity``). A value holds from its sample until the next one.
 - ``toasts``: every toast delivered, at the time it was posted.
 - ``events``: each step as it ran (writes, faults, a fault's end) and what went wrong doing it.
-- ``loops``: each loop's statistics at the end of the run (``LoopStats.as_dict()``).
+- ``loops``: each loop's statistics at the end of the run (``LoopStats.as_dict()``); during the
+  run each loop's ``state``, ``iteration``, ``ticks``, ``restarts`` and ``errors`` are series
+  ``loop:NAME.KEY`` (``loop:Control.state``).
+- ``after_shutdown``: the devices' values (``SIM:DEVICE.key``) and the fields as the cart's
+  ``shutdown()`` left them (``after_shutdown_error`` when they could not be read).
 
 :class:`TimelineSampler` fills it during a run: the cart's fields read off the loop threads (a
 read is an attribute read) and the bench's device samples, every ``interval_s``.
@@ -20,6 +24,7 @@ from __future__ import annotations
 import bisect
 import json
 import logging
+import re
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -38,7 +43,7 @@ class TimelineToast:
 
 @dataclass(frozen=True)
 class TimelineEvent:
-    """Something a step did (``kind``: "set", "fault", "fault_end", "error") at ``time``."""
+    """Something a step did (``kind``: "set", "refused", "fault", "fault_end", "error") at ``time``."""
 
     time: float
     step: int
@@ -71,6 +76,8 @@ class Timeline:
         self.events: list[TimelineEvent] = []
         self.step_times: dict[int, float] = {}  # step number -> when the step ran
         self.loops: dict[str, dict[str, Any]] = {}
+        self.after_shutdown: dict[str, Any] = {}
+        self.after_shutdown_error: str | None = None
         self.lock = threading.Lock()
         #: Called with each event as it is added (a recording of the run takes them so).
         self.event_listeners: list[Callable[[TimelineEvent], None]] = []
@@ -94,6 +101,13 @@ class Timeline:
     def add_toast(self, t: float, text: str, level: str = "info", loop: str | None = None) -> None:
         with self.lock:
             self.toasts.append(TimelineToast(t, text, level, loop))
+
+    def first_toast(self, pattern: str, start: float, level: str | None = None) -> TimelineToast | None:
+        """The first toast matching ``pattern`` (and ``level``) at or after ``start``."""
+        compiled = re.compile(pattern)
+        with self.lock:
+            return next((toast for toast in self.toasts if toast.time >= start and compiled.search(toast.text)
+                         and (level is None or toast.level == level)), None)
 
     def add_event(self, event: TimelineEvent) -> None:
         with self.lock:
@@ -160,6 +174,8 @@ class Timeline:
                 "events": [asdict(event) for event in self.events],
                 "step_times": {str(number): t for number, t in self.step_times.items()},
                 "loops": self.loops,
+                "after_shutdown": self.after_shutdown,
+                "after_shutdown_error": self.after_shutdown_error,
             }
 
     def write_json(self, path: str) -> None:
