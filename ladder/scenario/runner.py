@@ -48,7 +48,6 @@ class _StepRunner:
         self.timeline = timeline
         self.reports = reports
         self.stop_event = threading.Event()
-        self.fields = {f.name: f for f in fields_of(host.cart_class)}
         actions: list[tuple[float, int, int, int, Step, str]] = []
         for order, step in enumerate(scenario.steps):
             for repeat, at_s in enumerate(step.repeat_times()):
@@ -88,10 +87,8 @@ class _StepRunner:
         if step.refused:
             self._write_refused(step)
         elif step.set:
-            values = {name: self.fields[name].coerce(value, parse_text=False)
+            values = {name: self.host.write_field(name, value, source="scenario").value
                       for name, value in step.values(repeat).items()}
-            for name, value in values.items():
-                setattr(self.host.cart, name, value)
             text = ", ".join(f"{name} = {value!r}" for name, value in values.items())
             if step.every_s is not None:
                 text += f" (repeat {repeat + 1} of {step.count})"
@@ -118,7 +115,7 @@ class _StepRunner:
         for name, value in step.set.items():
             before = getattr(cart, name)
             try:
-                accepted = self.fields[name].coerce(value, parse_text=False)
+                accepted = self.host.write_field(name, value, source="scenario").value
             except FieldValueError as error:
                 after = getattr(cart, name)
                 timeline.add_event(TimelineEvent(timeline.since_origin(time.monotonic()), step.number, "refused",
@@ -128,7 +125,6 @@ class _StepRunner:
                     raise LadderError(f"{name} changed from {before!r} to {after!r} although the write of "
                                       f"{value!r} was refused") from None
                 continue
-            setattr(cart, name, accepted)
             raise LadderError(f"the write {name} = {value!r} was to be refused and was taken "
                               f"({name} is now {accepted!r})")
 
