@@ -584,7 +584,8 @@ def _substitute(value: Any, values: Mapping[str, Any], reader: _Reader, where: s
         return {key: _substitute(item, values, reader, f"{where}.{key_text(key)}" if where else key_text(key))
                 for key, item in value.items()}
     if isinstance(value, list):
-        return [_substitute(item, values, reader, f"{where}[{index}]") for index, item in enumerate(value, start=1)]
+        return [_substitute(item, values, reader, f"step {index}" if where == "step" else f"{where}[{index}]")
+                for index, item in enumerate(value, start=1)]
     return value
 
 

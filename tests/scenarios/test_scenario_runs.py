@@ -38,7 +38,8 @@ def test_the_scenario_meant_to_fail_fails_at_step_2_naming_the_expectation():
     assert failure.expectation.series == "linear_velocity" and failure.step == 2
     assert failure.seen == pytest.approx(0.5, abs=0.05) and 1.5 <= failure.seen_at_s <= 2.5
     assert failure.describe().startswith("step 2 FAIL linear_velocity == 1 ± 0.05 within 1 s: never held")
-    assert result.lines()[-1].startswith("FAIL meant to fail at step 2 (1/2 expectations held, failed at step 2")
+    # 2 of its own and the 4 after-shutdown checks of the two drives (which hold)
+    assert result.lines()[-1].startswith("FAIL meant to fail at step 2 (5/6 expectations held, failed at step 2;")
 
 
 @pytest.mark.timeout(120)
@@ -53,7 +54,7 @@ def test_ladder_bench_scenario_exit_code_verdicts_junit_and_picture(tmp_path: Pa
     assert "step 3 PASS no toast matching 'Ladder broken'" in out
     assert "FAIL meant to fail at step 2" in out and "seed 4242" in out
     root = ElementTree.parse(junit).getroot()
-    assert (root.tag, root.get("tests"), root.get("failures"), root.get("errors")) == ("testsuites", "2", "1", "0")
+    assert (root.tag, root.get("tests"), root.get("failures"), root.get("errors")) == ("testsuites", "6", "1", "0")
     suite = root.find("testsuite")
     assert suite is not None and suite.get("name") == "meant to fail at step 2"
     properties = {item.get("name"): item.get("value") for item in suite.iter("property")}
@@ -62,6 +63,7 @@ def test_ladder_bench_scenario_exit_code_verdicts_junit_and_picture(tmp_path: Pa
     failed = cases["step 2: linear_velocity == 1 ± 0.05 within 1 s"]
     assert failed.find("failure") is not None and "never held" in failed.find("failure").get("message")
     assert cases["step 3: no toast matching 'Ladder broken' throughout, to the end of the run"].find("failure") is None
+    assert cases["after shutdown: can:left.enabled == False after shutdown()"].find("failure") is None
     assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and picture.stat().st_size > 20_000
 
 
