@@ -7,7 +7,7 @@ when the other drive is lost. The heartbeat scenario (carts/scenarios) must fail
 from __future__ import annotations
 
 from carts.diff_drive import DiffDriveCart
-from ladder import use_ladder_logic
+from ladder import upper_io, use_ladder_logic
 
 
 class CartWithoutLossHandling(DiffDriveCart):
@@ -17,3 +17,18 @@ class CartWithoutLossHandling(DiffDriveCart):
     class Control(DiffDriveCart.Control):
         def lost_drives(self, drives):
             return []
+
+
+class CartLeavingDrivesOn(DiffDriveCart):
+    """DiffDriveCart whose shutdown() closes the bus but leaves both drives enabled at speed."""
+
+    def shutdown(self) -> None:
+        network = getattr(self, "network", None)
+        if network is not None:
+            network.close()
+
+
+class CartWithTooWideSpeedCommand(DiffDriveCart):
+    """DiffDriveCart whose speed command field takes up to 3 m/s (its range was widened)."""
+
+    linear_velocity_cmd = upper_io(0.0, minimum=-2.0, maximum=3.0, unit="m/s")
