@@ -202,8 +202,9 @@ class HostCore:
     ) -> None:
         """Make loop ``loop``'s ticks raise in place of calling ``operation()``: the next ``count``
         ticks, or every tick for ``for_s`` seconds from now (give one). The loop fails as on its
-        own exception (logged, toasted ``"Ladder broken: <message>"``, restarted or ended as
-        its parameters say); the cart is not touched. A later call replaces an earlier one.
+        own exception (toasted ``"Ladder broken: <message>"``, counted, restarted or ended as
+        its parameters say), but is logged as a WARNING without a traceback (it is the test's,
+        not a bug); the cart is not touched. A later call replaces an earlier one.
         """
         runner = next((runner for runner in self._runners if runner.name == loop), None)
         if runner is None:

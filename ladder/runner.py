@@ -243,10 +243,16 @@ class LoopRunner:
         message = error_message(error)
         kind = error_kind(error)
         self.stats.record_error(error, iteration)
-        self._restart_logged = self._log_failure(
-            "Ladder broken: %s (cart %s, loop %s, iteration %d)",
-            (message, self.cart_name, self.name, iteration), error, kind, caught_ns,
-        )
+        if isinstance(error, InjectedLoopFault):
+            # A test's own fault: said plainly, without a traceback into the runtime.
+            logger.warning("Ladder broken: %s (cart %s, loop %s, iteration %d; injected by inject_loop_fault)",
+                           message, self.cart_name, self.name, iteration)
+            self._restart_logged = True
+        else:
+            self._restart_logged = self._log_failure(
+                "Ladder broken: %s (cart %s, loop %s, iteration %d)",
+                (message, self.cart_name, self.name, iteration), error, kind, caught_ns,
+            )
         self.toasts.post(f"Ladder broken: {message}", self.name, level="error", kind=("broken", *kind))
         if self.state is LoopState.STOPPED:
             return  # a tick the host gave up waiting for at stop() ended: nothing to restart

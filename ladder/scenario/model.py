@@ -45,7 +45,46 @@ Expectations (see :mod:`ladder.scenario.expectations` for how each is judged):
   the rest of the run), with an optional ``level``.
 - ``loop = NAME`` (or ``"*"``, every loop) with statistics at the end of the run: ``restarts``,
   ``errors``, ``overruns``, ``skipped``, ``stalls``, ``ticks``, ``lateness_p99_ms``, ... each a
-  number (equal to it) or a table of comparisons (``{ at_most = 5 }``).
+  number (equal to it) or a table of comparisons (``{ at_most = 5 }``). With ``key`` (``state``,
+  ``iteration``, ``ticks``, ``restarts``, ``errors``) and a timing key, the loop's value on the
+  timeline (series ``loop:NAME.KEY``), compared as a field is: ``{ loop = "Control", key =
+  "state", equals = "restarting", throughout_s = 0.9, after_s = 0.05 }`` (no tick runs while it
+  is "restarting").
+- ``when = { ... }`` on a field, device, loop-key, toast or no_toast expectation (a response
+  check): the window opens at the moment the condition first holds at or after the step (a
+  value: ``field``, ``device`` + ``key`` or ``loop`` + ``key`` with comparisons; or ``toast =
+  PATTERN`` with an optional ``level``), not at the step; ``after_s`` counts from then. A
+  condition that never holds fails the expectation, saying so.
+
+Repeating steps: ``every_s = P`` with ``until_s = T`` (the last repeat at or before T) or
+``count = N`` runs the step's writes every P seconds from ``at_s``; a value ``{ ramp = [first,
+last] }`` goes linearly from the first repeat to the last, each repeat's value checked with the
+field's rules at load. A repeating step writes only (no fault); its expectations are anchored at
+its first repeat.
+
+Refused writes: ``refused = true`` on a step with ``set``: the values are not checked at load
+(only that the fields are upper IO); at run time each is written as an operator would
+(``host.write_field``) and must be refused, the field unchanged; the refusal is a ``refused``
+event on the timeline, a write that was taken is the step's failure.
+
+Loop faults: ``fault = { loop = "Control", kind = "raise", count = 1 }`` (or ``for_s = S``;
+``message`` the exception's text): the loop's ticks raise in place of ``operation()``
+(``host.inject_loop_fault``), so the loop fails, is toasted and restarts as its parameters say.
+
+After shutdown: ``[after_shutdown]`` judges the devices (``device``, ``key``) and fields as the
+cart's ``shutdown()`` left them (read once it returned; the simulators outlive it), with
+comparisons only. ``drives_safe = true`` (the default, on every scenario) checks every
+simulated drive disabled and commanded to zero, as the bench plugin's
+``BenchVocabulary.after_shutdown_checks()`` says for each kind of drive; ``drives_safe =
+false`` turns that off; ``expect = [...]`` adds checks of your own.
+
+Tables: ``[table] columns = ["speed", "fault_at_s"], rows = [[0.5, 1.0], [1.0, 2.0]]`` (and
+optionally ``names = [...]``) makes the file one scenario per row, each judged, reported and
+collected on its own (``NAME [ROW]``). ``${COLUMN}`` anywhere in the file is the row's value: a
+string that is only the placeholder becomes the value as it is (``at_s = "${fault_at_s}"`` is a
+number), one inside other text becomes text. Every column must be used; every row is checked
+whole at load (errors say ``FILE: row 2 (speed=1, fault_at_s=2): step 3...``).
+:func:`load_scenarios` reads every row, ``load_scenario(path, row=N)`` one.
 """
 
 from __future__ import annotations

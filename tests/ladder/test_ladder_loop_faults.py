@@ -100,3 +100,16 @@ def test_the_threaded_host_restarts_after_an_injected_failure():
         assert after[0] - before[0] >= 100.0
     finally:
         host.stop()
+
+
+def test_an_injected_failure_is_logged_as_a_warning_without_a_traceback(caplog):
+    host = SteppedHost(CountingCart)
+    host.start()
+    host.inject_loop_fault("Loop", count=1, message="planned")
+    with caplog.at_level("DEBUG", logger="ladder"):
+        host.advance(10)
+    (record,) = [r for r in caplog.records if "Ladder broken" in r.getMessage()]
+    assert record.levelname == "WARNING" and record.exc_info is None
+    assert record.getMessage() == ("Ladder broken: planned (cart CountingCart, loop Loop, iteration 0; "
+                                   "injected by inject_loop_fault)")
+    host.stop()
