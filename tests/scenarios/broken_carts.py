@@ -32,3 +32,11 @@ class CartWithTooWideSpeedCommand(DiffDriveCart):
     """DiffDriveCart whose speed command field takes up to 3 m/s (its range was widened)."""
 
     linear_velocity_cmd = upper_io(0.0, minimum=-2.0, maximum=3.0, unit="m/s")
+
+
+class CartWhoseControlDoesNotResume(DiffDriveCart):
+    """DiffDriveCart whose Control loop ends on its first exception (resume=False)."""
+
+    @use_ladder_logic(interval_ms=20, resume=False)
+    class Control(DiffDriveCart.Control):
+        pass

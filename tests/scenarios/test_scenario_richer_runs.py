@@ -126,3 +126,19 @@ def test_a_refused_write_is_on_the_timeline_and_a_ramp_reaches_the_drive(write_s
     assert all(0.1 * i - 0.05 <= event.time - 0.2 <= 0.1 * i + 0.3 for i, event in enumerate(sets))
     (refusal,) = [event for event in result.timeline.events if event.kind == "refused"]
     assert refusal.step == 2 and refusal.text.startswith("linear_velocity_cmd = -2.5 refused: ")
+
+
+@pytest.mark.timeout(120)
+def test_the_control_exception_scenario_fails_on_a_loop_that_does_not_resume():
+    result = run_scenario(SCENARIOS / "diff_drive_control_exception.scenario.toml",
+                          cart=f"{BROKEN}:CartWhoseControlDoesNotResume")
+    assert not result.passed
+    failed = {failure.expectation.describe(): failure for failure in result.failures}
+    state = failed["loop:Control.state == 'restarting' throughout 0.9 s, from 0.05 s after the step"]
+    assert state.seen == "ended"
+    assert "loop Control: restarts == 1, errors == 1 at the end" in failed
+    never = failed["loop:Control.iteration <= 5 within 0.1 s, from when loop:Control.restarts == 1 (first at or "
+                   "after the step)"]
+    assert "never held" in never.reason and "the window never opened" in never.reason
+    # the cart it drove is left to the after-shutdown check: shutdown() still stops the drives
+    assert all(item.passed for item in result.expectations if item.step == 0)
