@@ -764,7 +764,7 @@ class _StepContext:
     def check_series(self, series: str, where: str) -> str:
         if series.startswith("loop:"):
             loop, _, key = series[len("loop:"):].rpartition(".")
-            self.check_loop_key(loop, key, where)
+            self.check_loop_key(loop, key, where, where)
             return series
         if ":" in series:
             device, _, key = series.rpartition(".")
@@ -919,20 +919,6 @@ class _StepContext:
         first_values = repeats[0] if repeats else constant
         return dict(first_values), ramps, tuple(repeats)
 
-    def set_values(self, raw: Any, where: str) -> dict[str, Any]:
-        table = self.reader.table(raw, where)
-        upper = {name: f for name, f in self.fields.items() if f.kind is FieldKind.UPPER_IO}
-        values = {}
-        for name, value in table.items():
-            if name not in upper:
-                raise self.reader.error(f"{where}.{key_text(name)}", f"not an upper_io field of {self.cart_name} "
-                                                                     f"(upper_io: {', '.join(upper) or 'none'})")
-            try:
-                values[name] = upper[name].coerce(value, parse_text=False)
-            except FieldValueError as error:
-                raise self.reader.error(f"{where}.{key_text(name)}", error.problem) from None
-        return values
-
     def fault(self, raw: Any, where: str, at_s: float) -> Fault:
         reader = self.reader
         table = reader.table(raw, where)
@@ -995,13 +981,14 @@ class _StepContext:
             raise reader.error(f"{where}.message", f"expected a non-empty string, got {short_repr(message)}")
         return Fault("", f"loop:{loop}", "raise", {}, for_s, None, loop=loop, count=count, message=message)
 
-    def check_loop_key(self, loop: Any, key: Any, where: str) -> None:
+    def check_loop_key(self, loop: Any, key: Any, where_loop: str, where_key: str) -> None:
+        """A loop's timeline value (``loop:NAME.KEY``): the loop must be the cart's, the key known."""
         if not isinstance(loop, str) or loop not in self.loops:
-            raise self.reader.error(f"{where}.loop" if not where.endswith("plot") else where,
-                                    f"{short_repr(loop)} is no loop of {self.cart_name} (loops: {', '.join(self.loops)})")
+            raise self.reader.error(where_loop, f"{short_repr(loop)} is no loop of {self.cart_name} "
+                                                f"(loops: {', '.join(self.loops)})")
         if key not in LOOP_SERIES_KEYS:
-            raise self.reader.error(f"{where}.key" if not where.endswith("plot") else where,
-                                    f"a loop's timeline has no key {short_repr(key)} (keys: {', '.join(LOOP_SERIES_KEYS)})")
+            raise self.reader.error(where_key, f"a loop's timeline has no key {short_repr(key)} "
+                                               f"(keys: {', '.join(LOOP_SERIES_KEYS)})")
 
     def condition(self, raw: Any, where: str) -> Condition:
         """A ``when`` table: a field, device (with key) or loop (with key) and comparisons, or a
@@ -1048,7 +1035,7 @@ class _StepContext:
             raise reader.error(f"{where}.key", "missing: which of the device's values" if subject == "device"
                                else f"missing: which of the loop's values ({', '.join(LOOP_SERIES_KEYS)})")
         if subject == "loop":
-            self.check_loop_key(table["loop"], table["key"], where)
+            self.check_loop_key(table["loop"], table["key"], f"{where}.loop", f"{where}.key")
             return f"loop:{table['loop']}.{table['key']}"
         try:
             device, key = self.vocabulary.check_key(table["device"], table["key"], f"{reader.source}: {where}")
