@@ -27,9 +27,14 @@ __all__ = ["ScenarioResult", "SteppedHost", "load_scenario", "run_scenario"]
 
 
 class SteppedHost(HostCore):
-    """A host on a fake clock starting at 0 ms."""
+    """A host on a fake clock starting at 0 ms.
+
+    ``start()`` builds the cart and calls ``init()``; ``advance(ms)`` runs the ticks due; the
+    cart's fields are read and written directly on ``cart``; ``stop()`` calls ``shutdown()``.
+    """
 
     def __init__(self, cart_class: type, config: Mapping[str, Any] | None = None) -> None:
+        """A host for ``cart_class`` (its declarations checked now) with ``config`` (a mapping or None)."""
         self._now_ns = 0
         toasts = Toasts(clock=lambda: self._now_ns / 1e9, synchronous=True)
         super().__init__(cart_class, config, toasts, lambda: self._now_ns)
@@ -72,6 +77,7 @@ class SteppedHost(HostCore):
             self._now_ns = max(self._now_ns, chosen_time)
             if chosen.state is LoopState.RESTARTING:
                 chosen.restart(chosen_time)
+            self.check_stale(self._now_ns)
             chosen.run_tick(chosen_time, self._now_ns)
             ran += 1
         self._now_ns = max(self._now_ns, target)
