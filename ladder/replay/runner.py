@@ -104,8 +104,10 @@ def _scenario_of(data: RecordingData, cart: str | None) -> Any:
         raise LadderError(f"{data.path}: a recording of scenario {data.run.get('scenario', '?')!r}, whose file "
                           f"{source!r} is not there: give the bench config to replay on with --config FILE")
     seed = data.run.get("seed")
+    row = str(data.run.get("row", ""))  # a row of a scenario file's [table]
     try:
-        return load_scenario(source, cart=cart, seed=int(seed) if seed and seed.isdigit() else None)
+        return load_scenario(source, cart=cart, seed=int(seed) if seed and seed.isdigit() else None,
+                             row=int(row) if row.isdigit() else None)
     except ScenarioError as error:
         raise LadderError(f"{data.path}: the scenario it was recorded from does not load now "
                           f"(give --config FILE to replay on a bench config instead): {error}") from None

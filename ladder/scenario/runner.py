@@ -199,6 +199,7 @@ def _start_recording(record: Any, scenario: Scenario, host: CartHost, timeline: 
     recording = Recording(host, settings, run_info={
         "command": "scenario", "scenario": scenario.name, "source": scenario.source, "seed": scenario.seed,
         "target": run.target, "config": run.config_path,
+        **({"row": str(scenario.row)} if scenario.row is not None else {}),
     })
     timeline.event_listeners.append(lambda event: recording.add_event(
         event.kind, event.text, step=event.step, detail=event.detail, at_monotonic=timeline.origin + event.time))

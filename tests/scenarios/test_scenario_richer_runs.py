@@ -142,3 +142,17 @@ def test_the_control_exception_scenario_fails_on_a_loop_that_does_not_resume():
     assert "never held" in never.reason and "the window never opened" in never.reason
     # the cart it drove is left to the after-shutdown check: shutdown() still stops the drives
     assert all(item.passed for item in result.expectations if item.step == 0)
+
+
+@pytest.mark.timeout(120)
+def test_a_recorded_row_replays_on_its_own_row(write_scenario, tmp_path: Path):
+    from ladder.recording import read_recording
+    from ladder.replay.runner import plan_replay
+
+    path = write_scenario(TABLE, duration_s=3)
+    recording = tmp_path / "row2.mcap"
+    run_scenario(path, row=2, record=recording)
+    data = read_recording(recording)
+    assert data.run["row"] == "2"
+    plan = plan_replay(recording)
+    assert plan.scenario.row == 2 and plan.scenario.name == "test scenario [wrong]"
