@@ -155,4 +155,6 @@ def test_a_recorded_row_replays_on_its_own_row(write_scenario, tmp_path: Path):
     data = read_recording(recording)
     assert data.run["row"] == "2"
     plan = plan_replay(recording)
-    assert plan.scenario.row == 2 and plan.scenario.name == "test scenario [wrong]"
+    # the recording keeps the row's config and writes: the replay needs no table to pick from
+    assert plan.config_recorded and plan.scenario_name == "test scenario [wrong]"
+    assert [(write.field, write.value) for write in plan.writes] == [("linear_velocity_cmd", 0.4)]
