@@ -750,6 +750,18 @@ def _resolve_cart(reader: _Reader, target: str | type, config_path: str | None,
     return run, settings, vocabulary
 
 
+def _expect_entries(reader: _Reader, table: Mapping[str, Any], where: str) -> list[tuple[int, Any, str]]:
+    """A table's ``expect`` (one table or a list of them): each entry with its number and place."""
+    raw_expect = table.get("expect", [])
+    if isinstance(raw_expect, Mapping):
+        raw_expect = [raw_expect]
+    if not isinstance(raw_expect, list):
+        raise reader.error(f"{where}.expect", f"expected a table or a list of tables, got {short_repr(raw_expect)}")
+    many = len(raw_expect) > 1
+    return [(index, item, f"{where}.expect" + (f"[{index}]" if many else ""))
+            for index, item in enumerate(raw_expect, start=1)]
+
+
 class _StepContext:
     """Checks steps against the cart's fields and the bench's devices."""
 
@@ -811,15 +823,9 @@ class _StepContext:
         if fault is not None and every_s is not None:
             raise reader.error(f"{where}.fault", "a repeating step (every_s) writes values only; give the fault "
                                                  "a step of its own")
-        raw_expect = table.get("expect", [])
-        if isinstance(raw_expect, Mapping):
-            raw_expect = [raw_expect]
-        if not isinstance(raw_expect, list):
-            raise reader.error(f"{where}.expect", f"expected a table or a list of tables, got {short_repr(raw_expect)}")
-        many = len(raw_expect) > 1
         expectations = tuple(
-            self.expectation(number, index, item, f"{where}.expect" + (f"[{index}]" if many else ""), at_s)
-            for index, item in enumerate(raw_expect, start=1)
+            self.expectation(number, index, item, at, at_s)
+            for index, item, at in _expect_entries(reader, table, where)
         )
         if not values and fault is None and not expectations:
             raise reader.error(where, "does nothing: give set, fault or expect")
@@ -1059,14 +1065,7 @@ class _StepContext:
             for device, key, operator, operand in (checks() if checks is not None else []):
                 expectations.append(Expectation(0, len(expectations) + 1, "device", f"{device}.{key}",
                                                 "after_shutdown", (Comparison(operator, operand),)))
-        raw_expect = table.get("expect", [])
-        if isinstance(raw_expect, Mapping):
-            raw_expect = [raw_expect]
-        if not isinstance(raw_expect, list):
-            raise reader.error(f"{where}.expect", f"expected a table or a list of tables, got {short_repr(raw_expect)}")
-        many = len(raw_expect) > 1
-        for index, item in enumerate(raw_expect, start=1):
-            at = f"{where}.expect" + (f"[{index}]" if many else "")
+        for index, item, at in _expect_entries(reader, table, where):
             entry = reader.table(item, at)
             subjects = [key for key in ("field", "device") if key in entry]
             if len(subjects) != 1:
