@@ -289,6 +289,10 @@ class SerialControl(SimulatorControl):
             simulator.silent = False
         elif kind == "axis_error":
             simulator.inject_error(arguments["code"], target.detail["motor"])
+        elif kind == "stall":
+            simulator.stall(target.detail["motor"])
+        elif kind == "stall_end":
+            simulator.end_stall(target.detail["motor"])
 
     def _observe(self, device: Device) -> dict[str, Any]:
         simulator = self.simulator
@@ -304,6 +308,7 @@ class SerialControl(SimulatorControl):
                 "commanded_velocity": round(simulator.command_turns_s[motor] * 60.0, 3),
                 "actual_velocity": round(simulator.velocity_turns_s[motor] * 60.0, 3),
                 "error": simulator.error[motor],
+                "stall": simulator.stalled[motor],
             }
 
     def stop(self) -> None:

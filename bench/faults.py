@@ -28,7 +28,7 @@ device kind               faults (arguments)
 ``serial controller``     ``garbage`` / ``garbage_end``, ``disconnect`` / ``reconnect``,
                           ``error_reply`` (to, reply) / ``error_reply_end``, ``silence`` /
                           ``silence_end``
-``serial axis``           ``axis_error`` (code)
+``serial axis``           ``axis_error`` (code), ``stall`` / ``stall_end``
 ========================  ====================================================================
 
 A fault with an end (``heartbeat_stop`` ends with ``heartbeat_resume``) can be given a duration
@@ -172,6 +172,9 @@ DEVICE_FAULTS: dict[str, dict[str, FaultKind]] = {
     "serial axis": _kinds(
         FaultKind("axis_error", "the axis gets an error code (it brakes and goes idle until the error is cleared)",
                   (Argument("code", int, range=Range(1, 0xFFFF_FFFF)),)),
+        FaultKind("stall", "the motor stops following its command (a blocked motor): its velocity is held at 0 "
+                           "while the controller notices nothing (closed loop, no error)", ends="stall_end"),
+        FaultKind("stall_end", "the motor follows its command again"),
     ),
 }
 
@@ -188,7 +191,7 @@ DEVICE_KEYS: dict[str, tuple[str, ...]] = {
                      "silent"),
     "modbus bms": ("state_of_charge", "voltage", "silent"),
     "serial controller": ("connected", "garbage", "silent", "requests", "error_replies"),
-    "serial axis": ("enabled", "axis_state", "commanded_velocity", "actual_velocity", "error"),
+    "serial axis": ("enabled", "axis_state", "commanded_velocity", "actual_velocity", "error", "stall"),
 }
 #: Per drive kind, what its observed keys read once the cart's ``shutdown()`` left it safe:
 #: ``(key, comparison, operand)``, every one must hold (a position servo has no velocity command:

@@ -10,6 +10,10 @@ line); replies end in CRLF and carry a checksum when the request did.
 
 Two axes. The velocity follows the command at ``acceleration_rpm_s`` in closed loop and coasts
 down at that rate otherwise; an error (``inject_error``) brakes the axis to idle until ``sc``.
+A stall (:meth:`SimulatedSerialDrive.stall`, a blocked motor) holds the axis's velocity at 0 and
+its position where it stands while the controller notices nothing: the axis stays in closed loop
+without an error, and takes velocity commands as before; once :meth:`~SimulatedSerialDrive.end_stall`
+frees it, the velocity ramps toward the command again.
 ``axis<m>.requested_state`` reads 0 once taken, as in the firmware, and any write to it while the
 axis is in closed loop ends the closed-loop handler (the firmware's ``axis.cpp``): the motor is
 disarmed (counted in ``disarms``); a request for closed loop again re-arms it with the velocity
@@ -21,7 +25,7 @@ answer as those did: before 0.5.2 there is no ``sc`` and an empty line gets no a
 0.5.4 ``r axis<m>.error`` answers ``0d`` and ``w axis<m>.requested_state N`` answers
 ``not implemented``; before 0.5 ``v`` and ``f`` are in counts/s and counts (8192 a turn).
 
-Fault injection: ``garbage`` (each answer is replaced by random bytes and a newline),
+Fault injection: :meth:`~SimulatedSerialDrive.stall`, ``garbage`` (each answer is replaced by random bytes and a newline),
 ``silent`` (no answers, though requests are still obeyed), ``scripted_replies`` (lines that
 start with a given text are answered with a given line instead of being obeyed), and
 :meth:`SimulatedSerialDrive.disconnect` (closes its port; killing the pty pair makes both ends
@@ -159,6 +163,7 @@ class SimulatedSerialDrive:
         self.position_turns = [0.0, 0.0]
         self.axis_state = [AXIS_IDLE, AXIS_IDLE]
         self.error = [0, 0]
+        self.stalled = [False, False]  # fault injection: the motor is blocked (see stall())
         self.vbus_voltage = 24.0
         self.requests = 0
         self.error_replies = 0  # requests answered with one of the firmware's error lines
@@ -215,6 +220,20 @@ class SimulatedSerialDrive:
             self.error[motor] |= code
             self.axis_state[motor] = AXIS_IDLE
 
+    def stall(self, motor: int = 0) -> None:
+        """Block the axis's motor: its velocity drops to 0 and stays there, unnoticed by the
+        controller (closed loop, no error), until :meth:`end_stall`."""
+        with self.lock:
+            self._step()
+            self.stalled[motor] = True
+            self.velocity_turns_s[motor] = 0.0
+
+    def end_stall(self, motor: int = 0) -> None:
+        """Free the axis's motor: its velocity follows the command again."""
+        with self.lock:
+            self._step()
+            self.stalled[motor] = False
+
     def __enter__(self) -> SimulatedSerialDrive:
         return self.start()
 
@@ -232,6 +251,9 @@ class SimulatedSerialDrive:
         elapsed, self._last_step = now - self._last_step, now
         rate = self.acceleration_rpm_s / 60.0 * elapsed
         for motor in (0, 1):
+            if self.stalled[motor]:
+                self.velocity_turns_s[motor] = 0.0
+                continue
             running = self.axis_state[motor] == AXIS_CLOSED_LOOP and not self.error[motor]
             target = self.command_turns_s[motor] if running else 0.0
             velocity = self.velocity_turns_s[motor]
