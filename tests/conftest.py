@@ -75,13 +75,18 @@ def required_tool(name: str, how_to_get: str) -> str:
 #: Fixtures whose tests judge real-time figures: such a test is a `timing` test (tools/test runs
 #: those one at a time, apart from the rest).
 TIMING_FIXTURES = frozenset({"ticks_never_wait"})
+#: The reference scenarios run a cart and its simulators in real time against their own deadlines
+#: (a 400 ms heartbeat, a 500 ms follow timeout): `timing` tests too. Three of them at once beside a
+#: busy core once starved a simulator's heartbeat past its consumer time (a drive lost before the
+#: scenario's fault).
+REFERENCE_SCENARIOS = Path(__file__).resolve().parents[1] / "carts" / "scenarios"
 
 
 @pytest.hookimpl(tryfirst=True)  # before `-m` deselects by the markers added here
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     reasons: dict[str, str | None] = {}
     for item in items:
-        if TIMING_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+        if TIMING_FIXTURES.intersection(getattr(item, "fixturenames", ())) or item.path.parent == REFERENCE_SCENARIOS:
             item.add_marker(pytest.mark.timing)
         if "vcan" in item.keywords:
             if "vcan" not in reasons:
