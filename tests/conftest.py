@@ -5,6 +5,7 @@ an independent program as a peer."""
 from __future__ import annotations
 
 import glob
+import logging
 import os
 import shutil
 from collections.abc import Callable, Iterator, Sequence
@@ -14,6 +15,7 @@ from typing import Any
 import pytest
 
 from drivers.canbus import kernel_has_socketcan, network_interface_is_up
+from ladder.cli import NOISY_LIBRARIES
 from tests.support import (
     NamespaceUnavailable,
     NetworkNamespace,
@@ -70,6 +72,21 @@ def required_tool(name: str, how_to_get: str) -> str:
             pytest.fail(f"LADDER_REQUIRE_PEERS=1 but {reason}", pytrace=False)
         pytest.skip(reason)
     return path
+
+
+@pytest.fixture(autouse=True)
+def _logging_as_it_was() -> Iterator[None]:
+    """Each test leaves the logging set-up as it found it: an in-process ``ladder.cli.main()``
+    points the root logger at the test's captured stderr, which is closed once the test ends (the
+    next tests' records then failed with "I/O operation on closed file")."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    libraries = {name: logging.getLogger(name).level for name in NOISY_LIBRARIES}
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
+    for name, library_level in libraries.items():
+        logging.getLogger(name).setLevel(library_level)
 
 
 #: Fixtures whose tests judge real-time figures: such a test is a `timing` test (tools/test runs
