@@ -41,6 +41,7 @@ class Thermometer:
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.socket.bind(("127.0.0.1", 0))
         self.port = self.socket.getsockname()[1]
+        self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="thermometer", daemon=True)
 
     def start(self) -> Thermometer:
@@ -48,11 +49,14 @@ class Thermometer:
         return self
 
     def _serve(self) -> None:
-        while True:
+        # Waits a tenth of a second at a time: a socket closed under a blocked recvfrom() does not
+        # wake it, and its descriptor, reused by another socket, would be read in its place.
+        self.socket.settimeout(0.1)
+        while not self._stopping.is_set():
             try:
                 request, sender = self.socket.recvfrom(64)
-            except OSError:  # closed: stop
-                return
+            except TimeoutError:
+                continue
             with self.lock:
                 self.requests += 1
                 answer = None if self.silent or request != b"T?" else f"T={self.celsius:.2f}".encode()
@@ -60,8 +64,10 @@ class Thermometer:
                 self.socket.sendto(answer, sender)
 
     def stop(self) -> None:
+        self._stopping.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
         self.socket.close()
-        self._thread.join(2.0)
 
 
 class ThermoControl(SimulatorControl):
