@@ -85,7 +85,9 @@ class CanOpenRig(Rig):
         self.simulated = self.simulation.add(SimulatedCia402Drive(NODE, counts_per_revolution=counts))
         self.drive = Cia402Drive(self.network, Cia402DriveSettings(
             node_id=NODE, mode_of_operation="position", heartbeat_timeout_ms=400, recovery_retry_s=0.2,
-            units=units or DriveUnits()))
+            # As the bench configs have it: 3 SYNCs (60 ms) without a TPDO was once a loss of a
+            # simulator starved beside a busy core, before the test's own loss.
+            tpdo_timeout_syncs=15, units=units or DriveUnits()))
         self.drive.open()
 
     def ticks(self, seconds: float, decide: Callable[[], None] = lambda: None) -> list[bool]:
