@@ -184,6 +184,8 @@ class LoopRunner:
             self._fault_until_ns = None if for_ns is None else self.clock_ns() + for_ns
 
     def _injected_failure(self, started_ns: int) -> InjectedLoopFault | None:
+        if not self._fault_ticks and self._fault_until_ns is None:
+            return None  # the usual tick: no lock taken (a fault injected now counts from the next)
         with self._fault_lock:
             if self._fault_ticks > 0:
                 self._fault_ticks -= 1
